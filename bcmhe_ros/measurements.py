@@ -1,0 +1,56 @@
+"""Timestamped measurement records shared by the simulator, the estimator and the nodes.
+
+Stamps are integer nanoseconds (ROS time), so tick alignment never suffers float drift.
+Frames follow REP-103/105: the map frame is the known initial pose (paper section II-D);
+bearings are unit vectors in the robot body frame (base_link, x forward, y left).
+This module never imports rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WheelSpeeds:
+    """One odometry sample omega_{k,i} (``eq:odo_meas``), held constant until the next one."""
+
+    stamp_ns: int
+    omega: np.ndarray
+    """(2,) measured wheel angular velocities [right, left] in rad/s."""
+
+
+@dataclass(frozen=True)
+class InertialDelta:
+    """Integrated inertial increment u_k = z(t_{k+1}) - z(t_k) + d_in (``eq:inertial_meas_1``).
+
+    A map-frame increment of (x1, x2, theta); theta is not wrapped.
+    """
+
+    start_ns: int
+    end_ns: int
+    delta: np.ndarray
+    """(3,) [dx1 m, dx2 m, dtheta rad] in the map frame."""
+    covariance: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    """(3, 3) covariance of the increment (Q_in); NaN when the source does not say."""
+
+
+@dataclass(frozen=True)
+class BearingFrame:
+    """The bearing array y_k of one visual tick (``eq:bearing``) with known data association."""
+
+    stamp_ns: int
+    ids: np.ndarray
+    """(M,) int64 landmark ids, unique within the frame."""
+    bearings: np.ndarray
+    """(M, 2) body-frame bearing vectors (unit vector plus noise, not renormalised)."""
+
+
+@dataclass(frozen=True)
+class PoseTruth:
+    """Ground-truth pose for evaluation only; never given to the estimator."""
+
+    stamp_ns: int
+    pose: np.ndarray
+    """(3,) [x1 m, x2 m, theta rad] in the map frame, theta unwrapped."""
