@@ -19,6 +19,11 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .casadi_eval import BufferedFunction
+
+BATCH_BUCKET = 16
+"""Batched model evaluations are padded to a multiple of this many columns."""
+
 
 @dataclass(frozen=True)
 class RobotParams:
@@ -119,13 +124,36 @@ class Models:
         self.h_jac = ca.Function("h_jac", [z, l], [y, ca.jacobian(y, z), ca.jacobian(y, l)],
                                  ["z", "l"], ["y", "H_z", "H_l"])
 
+        self._predict_fast = BufferedFunction(self.predict)
+        self._f_dis_fast = BufferedFunction(self.f_dis)
+        self._h_jac_maps = {}
+
     # numpy conveniences -------------------------------------------------------------------
     def predict_np(self, z, P, W, Q_odo):
         """EKF prediction through one visual period; W is (m, 2) wheel speeds [rad/s]."""
-        zm, Pm = self.predict(np.asarray(z, float), np.asarray(P, float),
-                              np.asarray(W, float).T, np.asarray(Q_odo, float))
-        return np.asarray(zm).ravel(), np.asarray(Pm)
+        zm, Pm = self._predict_fast(z, P, np.asarray(W, float).T, Q_odo)
+        return zm.ravel(), Pm
 
     def f_dis_np(self, z, W):
         """f_dis,m(z, omega_{k,0:m-1}); W is (m, 2)."""
-        return np.asarray(self.f_dis(np.asarray(z, float), np.asarray(W, float).T)).ravel()
+        return self._f_dis_fast(z, np.asarray(W, float).T)[0].ravel()
+
+    def h_jac_batch(self, Z, L):
+        """h, H_z, H_l for n pairs: Z (n,3) poses (or one (3,) pose), L (n,2) landmarks.
+
+        Returns y (n,2), H_z (n,2,3), H_l (n,2,2).
+        """
+        L = np.asarray(L, float).reshape(-1, 2)
+        n = L.shape[0]
+        Z = np.broadcast_to(np.asarray(Z, float), (n, 3)) if np.ndim(Z) == 1 else np.asarray(Z, float)
+        cap = max(BATCH_BUCKET, -(-n // BATCH_BUCKET) * BATCH_BUCKET)
+        f = self._h_jac_maps.get(cap)
+        if f is None:
+            f = self._h_jac_maps[cap] = BufferedFunction(self.h_jac.map(cap, "serial"))
+        Zp = np.zeros((cap, 3))
+        Lp = np.zeros((cap, 2))
+        Lp[:, 0] = 1.0                      # padding: a landmark 1 m ahead, far from singular
+        Zp[:n], Lp[:n] = Z, L
+        y, Hz, Hl = f(Zp.T, Lp.T)
+        return (y.T[:n], Hz.reshape(2, cap, 3).transpose(1, 0, 2)[:n],
+                Hl.reshape(2, cap, 2).transpose(1, 0, 2)[:n])

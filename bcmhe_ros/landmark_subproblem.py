@@ -1,0 +1,124 @@
+"""The per-landmark subproblem (P_k,l,j) of section IV-A and its parallel dispatch.
+
+    min_p ||p - l_hat_{k-N}||^2_{Pi_jj,k-N^-1} + sum_l a_l ||y_l - h(z_hat_l, p)||^2_{R_vis^-1}
+
+is solved with a fixed number of Gauss-Newton iterations (Algorithm 1: "a fixed number of
+iterations"), warm-started at the latest estimate. The iterations are unrolled into one
+CasADi SX function whose Jacobian dh/dl comes from CasADi's AD; it is mapped over a fixed
+batch of ``chunk`` landmarks. Chunks go to a ``ThreadPoolExecutor``: CasADi releases the
+GIL while a Function runs, so chunks really run in parallel. Every landmark is computed by
+the same scalar code whatever chunk it lands in, so results are bit-identical for any
+number of workers.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import casadi as ca
+import numpy as np
+
+from .casadi_eval import BufferedFunction
+from .models import bearing
+
+
+def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
+    """One landmark's unrolled Gauss-Newton solve of (P_k,l,j) for a window of W states.
+
+    Inputs: p0 (2) warm start, prior mean (2), prior information Pi^-1 (2x2),
+    Z (3xW) window states, Y (2xW) bearings, A (1xW) data association a_l, R_vis^-1 (2x2).
+    Output: p* (2) after the fixed number of iterations.
+    """
+    p0 = ca.SX.sym("p0", 2)
+    pm = ca.SX.sym("prior_mean", 2)
+    Pinv = ca.SX.sym("prior_info", 2, 2)
+    Z = ca.SX.sym("Z", 3, window)
+    Y = ca.SX.sym("Y", 2, window)
+    A = ca.SX.sym("A", 1, window)
+    Rinv = ca.SX.sym("Rinv", 2, 2)
+
+    ps = ca.SX.sym("p", 2)
+    H = Pinv
+    g = Pinv @ (ps - pm)
+    cost = (ps - pm).T @ Pinv @ (ps - pm)
+    for w in range(window):
+        hw = bearing(Z[:, w], ps)
+        Jw = ca.jacobian(hw, ps)          # dh/dl by CasADi AD
+        rw = Y[:, w] - hw
+        seen = A[0, w] > 0.5
+        # if_else keeps an unseen slot (padding, or p on top of the robot) out of the sum.
+        H = H + ca.if_else(seen, Jw.T @ Rinv @ Jw, ca.SX.zeros(2, 2))
+        g = g - ca.if_else(seen, Jw.T @ Rinv @ rw, ca.SX.zeros(2, 1))
+        cost = cost + ca.if_else(seen, rw.T @ Rinv @ rw, 0)
+    terms = ca.Function("gauss_newton_terms", [ps, pm, Pinv, Z, Y, A, Rinv], [H, g, cost])
+
+    p = p0
+    for _ in range(iterations):
+        H, g, _ = terms(p, pm, Pinv, Z, Y, A, Rinv)
+        dp = -ca.solve(H, g)
+        n = ca.norm_2(dp)
+        p = p + dp * ca.fmin(1.0, max_step / (n + 1e-300))
+    return ca.Function("landmark_subproblem", [p0, pm, Pinv, Z, Y, A, Rinv], [p],
+                       ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
+
+
+class LandmarkStage:
+    """Solves (P_k,l,j) for every landmark seen at tick k, chunk by chunk over a thread pool."""
+
+    def __init__(self, iterations: int, max_step: float, chunk: int, workers: int):
+        self.iterations, self.max_step = int(iterations), float(max_step)
+        self.chunk, self.workers = int(chunk), int(workers)
+        self._mapped = {}  # window length -> Function mapped over `chunk` landmarks
+        self._pool = ThreadPoolExecutor(max_workers=self.workers,
+                                        thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
+
+    def mapped(self, window: int) -> BufferedFunction:
+        """The solver for one window length, mapped over a chunk (built once, then reused)."""
+        f = self._mapped.get(window)
+        if f is None:
+            single = build_landmark_solver(window, self.iterations, self.max_step)
+            # Z (input 3) and Rinv (input 6) are shared by the whole chunk.
+            f = BufferedFunction(single.map("landmark_chunk", "serial", self.chunk, [3, 6], []))
+            self._mapped[window] = f
+        return f
+
+    def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
+        """Solve L independent landmark subproblems.
+
+        p0, prior_mean: (L, 2); prior_info: (L, 2, 2); Z: (3, W); Y: (L, W, 2); A: (L, W).
+        Returns p* (L, 2).
+        """
+        L = p0.shape[0]
+        W = Z.shape[1]
+        if L == 0:
+            return np.zeros((0, 2))
+        f = self.mapped(W)
+        C = self.chunk
+        n_chunks = -(-L // C)
+        pad = n_chunks * C - L
+        # Padding rows: a unit prior and no measurement, so the padded solve is trivial.
+        P0 = np.vstack([p0, np.zeros((pad, 2))]).T
+        PM = np.vstack([prior_mean, np.zeros((pad, 2))]).T
+        PI = np.concatenate([prior_info, np.broadcast_to(np.eye(2), (pad, 2, 2))], axis=0)
+        PI = PI.transpose(1, 0, 2).reshape(2, -1)          # [info_0 | info_1 | ...]
+        YY = np.concatenate([Y, np.zeros((pad, W, 2))], axis=0)
+        YY = YY.transpose(2, 0, 1).reshape(2, -1)           # per landmark W columns
+        AA = np.concatenate([A, np.zeros((pad, W))], axis=0).reshape(1, -1)
+        Zc = np.ascontiguousarray(Z, dtype=float)
+        Rc = np.ascontiguousarray(Rinv, dtype=float)
+
+        def run(c):
+            a, b = c * C, (c + 1) * C
+            out = f(P0[:, a:b], PM[:, a:b], PI[:, 2 * a:2 * b], Zc,
+                    YY[:, W * a:W * b], AA[:, W * a:W * b], Rc)
+            return out[0]
+
+        if self._pool is None or n_chunks == 1:
+            results = [run(c) for c in range(n_chunks)]
+        else:
+            results = list(self._pool.map(run, range(n_chunks)))
+        return np.hstack(results).T[:L]
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
