@@ -161,42 +161,33 @@ class BcdMhe:
         l_before = self._l[seen].copy()
         timing["bookkeeping"] = time.perf_counter() - t0
 
-        # Landmark subproblems (P_k,l,j) for the landmarks seen at k.
-        t1 = time.perf_counter()
+        # Block-coordinate descent: landmark subproblems (P_k,l,j) for the landmarks seen at
+        # k, then the state subproblem (P_k,z) at l_hat_k (moving phase only). The paper does
+        # one sweep; more sweeps re-solve both blocks, the landmarks at the new window zeta*.
         past = self.window.last(s.horizon)          # ticks k-N .. k-1 (fewer while k < N)
         Z = np.vstack([self._window_state(r) for r in past] + [z_plus]) if past else z_plus[None]
-        if seen.size:
-            start = past[0] if past else None
-            k0 = start.k if start is not None else k
-            prior_mean = self._l_init[seen].copy()
-            prior_cov = self._P_init[seen].copy()
-            if start is not None:
-                old = (seen < start.l_hat.shape[0]) & (self._born[seen] <= k0)
-                prior_mean[old] = start.l_hat[seen[old]]
-                prior_cov[old] = start.P_ll[seen[old]]
-            frames = [(r.seen, r.bearings) for r in past] + [(seen, Y)]
-            Yw, Aw = self._window_measurements(seen, frames)
-            p = self.landmark_stage.solve(self._l[seen], prior_mean, np.linalg.inv(prior_cov),
-                                             Z.T, Yw, Aw, self._Rinv)
-            self._l[seen] = p
-        timing["landmarks"] = time.perf_counter() - t1
-
-        # State subproblem (P_k,z) at l_hat_k in the moving phase.
-        t2 = time.perf_counter()
-        if z_fixed is not None:
-            z_hat = z_fixed
-        elif moving:
+        landmark_problem = self._landmark_problem(seen, Y, past) if seen.size else None
+        z_hat = z_fixed if z_fixed is not None else z_plus
+        timing["landmarks"] = timing["state"] = 0.0
+        for _ in range(s.bcd_sweeps):
+            t1 = time.perf_counter()
+            if landmark_problem is not None:
+                prior_mean, prior_info, Yw, Aw = landmark_problem
+                self._l[seen] = self.landmark_stage.solve(self._l[seen], prior_mean, prior_info,
+                                                          Z.T, Yw, Aw, self._Rinv)
+            t2 = time.perf_counter()
+            timing["landmarks"] += t2 - t1
+            if not moving or z_fixed is not None:
+                break
             start = past[0]
             U = np.vstack([r.u_in for r in past[1:]] + [u])
             frames = [(self._l[r.seen], r.bearings, self._P[r.seen]) for r in past] + \
                 [(self._l[seen], Y, self._P[seen])]
-            zeta, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames)
+            Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames)
+            z_hat = Z[-1]
             if s.window_states == "smoothed":
-                self._smoothed = {start.k + i: zeta[i] for i in range(zeta.shape[0])}
-            z_hat = zeta[-1]
-        else:
-            z_hat = z_plus
-        timing["state"] = time.perf_counter() - t2
+                self._smoothed = {start.k + i: Z[i] for i in range(Z.shape[0])}
+            timing["state"] += time.perf_counter() - t2
 
         # Arrival cost Pi_k (block-diagonal EKF correction at y_k).
         t3 = time.perf_counter()
@@ -204,6 +195,8 @@ class BcdMhe:
             self._P[seen] = self.arrival.correct_landmarks(z_plus, P_plus, l_before, self._P[seen])
         if P_fixed is not None:
             P_zz = P_fixed
+        elif not s.arrival_state_correction:
+            P_zz = P_plus
         else:
             P_zz = self.arrival.correct_state(z_plus, P_plus, self._l[seen], self._P[seen])
         timing["arrival_cost"] = time.perf_counter() - t3
@@ -220,6 +213,22 @@ class BcdMhe:
             landmark_covariances=self._P[:n].copy(), seen_ids=ids.copy(),
             new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing)
         return self._last
+
+    def _landmark_problem(self, seen, Y, past):
+        """Priors (l_hat_{k-N}, Pi_jj,k-N) and window bearings of (P_k,l,j) for the seen landmarks.
+
+        A landmark first seen after the window start has its initialisation as prior.
+        """
+        start = past[0] if past else None
+        prior_mean = self._l_init[seen].copy()
+        prior_cov = self._P_init[seen].copy()
+        if start is not None:
+            old = self._born[seen] <= start.k
+            prior_mean[old] = start.l_hat[seen[old]]
+            prior_cov[old] = start.P_ll[seen[old]]
+        frames = [(r.seen, r.bearings) for r in past] + [(seen, Y)]
+        Yw, Aw = self._window_measurements(seen, frames)
+        return prior_mean, np.linalg.inv(prior_cov), Yw, Aw
 
     def _window_state(self, record: TickRecord) -> np.ndarray:
         if self.settings.window_states == "smoothed":

@@ -15,7 +15,7 @@ import numpy as np
 
 from .algorithm import BcdMhe
 from .models import Models
-from .settings import EstimatorSettings
+from .settings import EstimatorSettings, profile
 
 
 def wrap_angle(a):
@@ -131,10 +131,12 @@ def run_scenario(scenario: str = "circle", seed: Optional[int] = None,
     return run_ticks(sim.ticks(), truth, settings, on_estimate=on_estimate)
 
 
-def settings_for_scenario(cfg, **changes) -> EstimatorSettings:
-    """Estimator settings whose robot, clocks and noise model match a scenario's config."""
-    base = EstimatorSettings()
+def settings_for_scenario(cfg, profile_name: str = "paper", **changes) -> EstimatorSettings:
+    """Estimator settings whose robot, clocks, noise model and landmark initialisation match a
+    scenario's config (the init depth follows the sensor's range, a sensor spec, not truth)."""
+    base = profile(profile_name)
     values = dict(
+        landmark_init_depth=0.95 * cfg.bearing_range, landmark_init_sigma_along=0.25 * cfg.bearing_range,
         wheel_separation=cfg.robot.D, wheel_radius_right=cfg.robot.R_r,
         wheel_radius_left=cfg.robot.R_l, dt_odo=cfg.dt_odo, dt_vis=cfg.dt_vis,
         r_vis=tuple(np.diag(cfg.R_vis)), q_in=tuple(np.diag(cfg.Q_in)), q_odo=tuple(np.diag(cfg.Q_odo)))

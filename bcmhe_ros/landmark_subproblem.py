@@ -22,7 +22,7 @@ from .models import bearing
 
 
 def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
-    """One landmark's unrolled Gauss-Newton solve of (P_k,l,j) for a window of W states.
+    """One landmark's unrolled, monotone Gauss-Newton solve of (P_k,l,j) for a window of W states.
 
     Inputs: p0 (2) warm start, prior mean (2), prior information Pi^-1 (2x2),
     Z (3xW) window states, Y (2xW) bearings, A (1xW) data association a_l, R_vis^-1 (2x2).
@@ -51,12 +51,24 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
         cost = cost + ca.if_else(seen, rw.T @ Rinv @ rw, 0)
     terms = ca.Function("gauss_newton_terms", [ps, pm, Pinv, Z, Y, A, Rinv], [H, g, cost])
 
+    cost_only = ca.Function("cost", [ps, pm, Pinv, Z, Y, A, Rinv], [cost])
+
+    # Gauss-Newton with a monotone step choice: of the steps {1, 1/2, 1/4} x dp (dp capped
+    # at max_step) take the one of least cost, or stay if none decreases it. Plain GN can
+    # oscillate on these large-residual problems; this keeps every iteration a descent.
     p = p0
     for _ in range(iterations):
-        H, g, _ = terms(p, pm, Pinv, Z, Y, A, Rinv)
+        H, g, c0 = terms(p, pm, Pinv, Z, Y, A, Rinv)
         dp = -ca.solve(H, g)
-        n = ca.norm_2(dp)
-        p = p + dp * ca.fmin(1.0, max_step / (n + 1e-300))
+        dp = dp * ca.fmin(1.0, max_step / (ca.norm_2(dp) + 1e-300))
+        best_p, best_c = p, c0
+        for alpha in (0.25, 0.5, 1.0):
+            cand = p + alpha * dp
+            c = cost_only(cand, pm, Pinv, Z, Y, A, Rinv)
+            better = c < best_c
+            best_p = ca.if_else(better, cand, best_p)
+            best_c = ca.if_else(better, c, best_c)
+        p = best_p
     return ca.Function("landmark_subproblem", [p0, pm, Pinv, Z, Y, A, Rinv], [p],
                        ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
 

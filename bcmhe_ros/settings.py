@@ -49,6 +49,8 @@ class EstimatorSettings:
     """Gauss-Newton iterations of each landmark subproblem (P_k,l,j) per tick."""
     state_iterations: int = 2
     """Gauss-Newton iterations of the state subproblem (P_k,z) per tick."""
+    bcd_sweeps: int = 1
+    """Block-coordinate sweeps per tick (landmarks, then state); the paper does 1."""
     max_landmark_step: float = 1.0
     """Largest landmark move of one Gauss-Newton iteration [m] (step is scaled down past it)."""
     window_states: str = "filtered"
@@ -57,16 +59,20 @@ class EstimatorSettings:
     state_bearing_weight: str = "paper"
     """Weight of a bearing in (P_k,z): 'paper' = R_vis^-1 as written; 'landmark_inflated' =
     (R_vis + H_l Pi_jj H_l^T)^-1, which discounts landmarks that are still uncertain."""
+    arrival_state_correction: bool = True
+    """Correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the
+    predicted Pi+_zz: the block-diagonal EKF then cannot grow overconfident in the pose."""
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: tuple = (0.0, 0.0, 0.0)
     """z_0 [m, m, rad]: the known initial pose, origin of the map frame."""
     initial_pose_variance: tuple = (1e-6, 1e-6, 1e-6)
     """diag(Pi_zz,0): the pose is known, so tiny (must stay > 0: Pi must be SPD)."""
-    landmark_init_depth: float = 1.0
-    """Depth along the first bearing ray at which a new landmark is placed [m]."""
-    landmark_init_sigma_along: float = 1.0
-    """Std-dev of a new landmark along its first ray [m] (wide: depth is unobserved)."""
-    landmark_init_sigma_across: float = 0.5
+    landmark_init_depth: float = 1.9
+    """Depth along the first bearing ray at which a new landmark is placed [m]. A landmark
+    usually enters the view at the sensor's range, so ~0.95 x range (circle: 2 m)."""
+    landmark_init_sigma_along: float = 0.5
+    """Std-dev of a new landmark along its first ray [m] (~0.25 x range: depth unobserved)."""
+    landmark_init_sigma_across: float = 0.1
     """Std-dev of a new landmark across its first ray [m], before that ray is fused."""
     # -- execution --------------------------------------------------------------------------
     workers: int = 1
@@ -105,7 +111,7 @@ class EstimatorSettings:
             elif not np.all(np.isfinite(arr)):
                 errors.append(f"initial_pose must be finite, got {v!r}")
         for name, lo in (("horizon", 1), ("landmark_iterations", 1), ("state_iterations", 1),
-                         ("workers", 1), ("chunk_size", 1)):
+                         ("workers", 1), ("chunk_size", 1), ("bcd_sweeps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 errors.append(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -115,6 +121,8 @@ class EstimatorSettings:
             ratio = self.dt_vis / self.dt_odo
             if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
                 errors.append(f"dt_vis ({self.dt_vis}) must be an integer multiple of dt_odo ({self.dt_odo})")
+        if not isinstance(self.arrival_state_correction, (bool, np.bool_)):
+            errors.append(f"arrival_state_correction must be true or false, got {self.arrival_state_correction!r}")
         if self.state_bearing_weight not in BEARING_WEIGHTS:
             errors.append(f"state_bearing_weight must be one of {BEARING_WEIGHTS}, got {self.state_bearing_weight!r}")
         if errors:
@@ -158,6 +166,23 @@ class EstimatorSettings:
 
     def replace(self, **changes) -> "EstimatorSettings":
         return dataclasses.replace(self, **changes)
+
+
+PROFILES = {
+    "paper": {},
+    "consistent": {"state_bearing_weight": "landmark_inflated",
+                   "arrival_state_correction": False, "bcd_sweeps": 3},
+}
+"""Named setting sets. 'paper' is the paper's equations (the defaults). 'consistent' weighs
+bearings in (P_k,z) by the landmark uncertainty, keeps the block-diagonal EKF from growing
+overconfident in the pose, and does 3 block-coordinate sweeps per tick (README: why)."""
+
+
+def profile(name: str, **changes) -> "EstimatorSettings":
+    """EstimatorSettings of a named profile, with `changes` on top."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return EstimatorSettings(**{**PROFILES[name], **changes})
 
 
 def field_docs() -> dict:

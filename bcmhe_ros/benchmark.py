@@ -1,0 +1,128 @@
+"""Speed benchmark: prints the numbers of the README's speed table.
+
+1. Per-tick latency of Algorithm 1 on the circle scenario (N = 10): the wall time of each
+   ``BcdMhe.step`` call alone (simulation and scoring are outside the timed region).
+2. The landmark stage alone, (P_k,l,j) for L landmarks seen at once in one synthetic tick,
+   at 1 and 2 worker threads, with a check that both give bit-identical estimates.
+
+    python -m bcmhe_ros.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from .landmark_subproblem import LandmarkStage
+from .models import bearing  # noqa: F401  (documents that the stage uses eq:bearing)
+from .settings import EstimatorSettings
+
+
+def tick_latency(scenario: str, workers: int, seed: int = 0, horizon: int = 10):
+    """Latency [s] of every BcdMhe.step over one run of `scenario`."""
+    from sim_ros import Simulator, load_scenario
+
+    from .algorithm import BcdMhe
+    from .evaluation import settings_for_scenario
+
+    cfg = load_scenario(scenario)
+    settings = settings_for_scenario(cfg, workers=workers, horizon=horizon)
+    sim = Simulator(cfg, seed=seed)
+    ticks = sim.run()                      # simulate first: only the estimator is timed
+    lat = []
+    seen = []
+    with BcdMhe(settings) as est:
+        t0 = ticks[0].bearings
+        est.start(t0.stamp_ns, t0.ids, t0.bearings)
+        for tick in ticks[1:]:
+            W = np.stack([w.omega for w in tick.odometry])
+            y = tick.bearings
+            t = time.perf_counter()
+            est.step(y.stamp_ns, W, tick.inertial.delta, y.ids, y.bearings)
+            lat.append(time.perf_counter() - t)
+            seen.append(y.ids.size)
+    return np.array(lat), np.array(seen)
+
+
+def synthetic_landmark_tick(n_landmarks: int, window: int, seed: int = 0):
+    """A window of W poses on a circle and L landmarks around it, with noisy bearings."""
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0.0, 0.5, window)
+    Z = np.stack([2.0 * np.sin(s / 2.0), 2.0 - 2.0 * np.cos(s / 2.0), s / 2.0], axis=1)
+    ang = rng.uniform(0, 2 * np.pi, n_landmarks)
+    rad = rng.uniform(0.5, 2.0, n_landmarks)
+    L = Z[-1, :2] + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+    Y = np.zeros((n_landmarks, window, 2))
+    for w in range(window):
+        d = L - Z[w, :2]
+        c, sn = np.cos(Z[w, 2]), np.sin(Z[w, 2])
+        body = np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], axis=1)
+        Y[:, w] = body / np.linalg.norm(body, axis=1, keepdims=True) + rng.normal(0, 0.03, (n_landmarks, 2))
+    A = np.ones((n_landmarks, window))
+    p0 = L + rng.normal(0, 0.2, L.shape)
+    prior_info = np.broadcast_to(np.eye(2) / 0.25, (n_landmarks, 2, 2)).copy()
+    return p0, p0.copy(), prior_info, Z.T.copy(), Y, A, np.eye(2) / 0.001
+
+
+def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: EstimatorSettings):
+    """Median wall time [s] of LandmarkStage.solve for one synthetic tick, and its result."""
+    args = synthetic_landmark_tick(n_landmarks, settings.horizon + 1)
+    stage = LandmarkStage(settings.landmark_iterations, settings.max_landmark_step,
+                          settings.chunk_size, workers)
+    try:
+        out = stage.solve(*args)           # builds the function (excluded from timing)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            stage.solve(*args)
+            times.append(time.perf_counter() - t)
+    finally:
+        stage.close()
+    return float(np.median(times)), out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default="circle", help="scenario for the tick latency")
+    parser.add_argument("--landmarks", type=int, default=1000, help="landmarks seen at once")
+    parser.add_argument("--repeats", type=int, default=30, help="repetitions of the landmark stage")
+    parser.add_argument("--horizon", type=int, default=10, help="N")
+    args = parser.parse_args(argv)
+
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"python {platform.python_version()}")
+    print(f"\n## Per visual tick, {args.scenario}, N = {args.horizon} (BcdMhe.step wall time)\n")
+    print("| workers | ticks | landmarks seen per tick (mean) | p50 [ms] | p99 [ms] | max [ms] |")
+    print("|---|---|---|---|---|---|")
+    for workers in (1, 2):
+        lat, seen = tick_latency(args.scenario, workers, horizon=args.horizon)
+        ms = lat * 1e3
+        print(f"| {workers} | {ms.size} | {seen.mean():.1f} | {np.percentile(ms, 50):.2f} | "
+              f"{np.percentile(ms, 99):.2f} | {ms.max():.2f} |")
+
+    settings = EstimatorSettings(horizon=args.horizon)
+    print(f"\n## Landmark stage alone: {args.landmarks} landmarks seen in one tick, "
+          f"window {args.horizon + 1}, {settings.landmark_iterations} Gauss-Newton iterations, "
+          f"chunks of {settings.chunk_size}\n")
+    print("| workers | median [ms] | per landmark [us] | speed-up |")
+    print("|---|---|---|---|")
+    base = None
+    ref = None
+    for workers in (1, 2):
+        t, out = landmark_stage_time(args.landmarks, workers, args.repeats, settings)
+        base = base or t
+        if ref is None:
+            ref = out
+        identical = np.array_equal(ref, out)
+        print(f"| {workers} | {t * 1e3:.2f} | {t / args.landmarks * 1e6:.1f} | {base / t:.2f}x |"
+              + ("" if identical else "  <- NOT bit-identical to 1 worker!"))
+    print(f"\nestimates bit-identical across worker counts: {identical}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
