@@ -181,8 +181,8 @@ class BcdMhe:
                 break
             start = past[0]
             U = np.vstack([r.u_in for r in past[1:]] + [u])
-            frames = [(self._l[r.seen], r.bearings, self._P[r.seen]) for r in past] + \
-                [(self._l[seen], Y, self._P[seen])]
+            frames = [self._state_frame(r.seen, r.bearings, k) for r in past] + \
+                [self._state_frame(seen, Y, k)]
             Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames)
             z_hat = Z[-1]
             if s.window_states == "smoothed":
@@ -229,6 +229,15 @@ class BcdMhe:
         frames = [(r.seen, r.bearings) for r in past] + [(seen, Y)]
         Yw, Aw = self._window_measurements(seen, frames)
         return prior_mean, np.linalg.inv(prior_cov), Yw, Aw
+
+    def _state_frame(self, idx, bearings, k):
+        """(l_hat, y, Pi_jj) of the bearings of one window tick that enter (P_k,z): those of
+        landmarks tracked for at least ``state_landmark_min_age`` ticks (a parallax gate)."""
+        age = self.settings.state_landmark_min_age
+        if age:
+            keep = self._born[idx] <= k - age
+            idx, bearings = idx[keep], bearings[keep]
+        return self._l[idx], bearings, self._P[idx]
 
     def _window_state(self, record: TickRecord) -> np.ndarray:
         if self.settings.window_states == "smoothed":

@@ -59,6 +59,9 @@ class EstimatorSettings:
     state_bearing_weight: str = "paper"
     """Weight of a bearing in (P_k,z): 'paper' = R_vis^-1 as written; 'landmark_inflated' =
     (R_vis + H_l Pi_jj H_l^T)^-1, which discounts landmarks that are still uncertain."""
+    state_landmark_min_age: int = 0
+    """A landmark's bearings enter (P_k,z) once it has been tracked this many ticks (0 = at
+    once, the paper). A parallax gate: a young landmark's depth is still poor."""
     arrival_state_correction: bool = True
     """Correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the
     predicted Pi+_zz: the block-diagonal EKF then cannot grow overconfident in the pose."""
@@ -111,7 +114,8 @@ class EstimatorSettings:
             elif not np.all(np.isfinite(arr)):
                 errors.append(f"initial_pose must be finite, got {v!r}")
         for name, lo in (("horizon", 1), ("landmark_iterations", 1), ("state_iterations", 1),
-                         ("workers", 1), ("chunk_size", 1), ("bcd_sweeps", 1)):
+                         ("workers", 1), ("chunk_size", 1), ("bcd_sweeps", 1),
+                         ("state_landmark_min_age", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 errors.append(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -171,11 +175,13 @@ class EstimatorSettings:
 PROFILES = {
     "paper": {},
     "consistent": {"state_bearing_weight": "landmark_inflated",
-                   "arrival_state_correction": False, "bcd_sweeps": 3},
+                   "arrival_state_correction": False, "bcd_sweeps": 3,
+                   "state_landmark_min_age": 20},
 }
 """Named setting sets. 'paper' is the paper's equations (the defaults). 'consistent' weighs
-bearings in (P_k,z) by the landmark uncertainty, keeps the block-diagonal EKF from growing
-overconfident in the pose, and does 3 block-coordinate sweeps per tick (README: why)."""
+bearings in (P_k,z) by the landmark uncertainty, lets only landmarks tracked for 2 s into
+(P_k,z), keeps the block-diagonal EKF from growing overconfident in the pose, and does 3
+block-coordinate sweeps per tick (README: why)."""
 
 
 def profile(name: str, **changes) -> "EstimatorSettings":
