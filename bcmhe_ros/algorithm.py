@@ -58,6 +58,8 @@ class BcdMhe:
         self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo)
         self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
                                             s.chunk_size, s.workers)
+        # Every problem shape is built here, so no tick pays for a CasADi build.
+        self.landmark_stage.warm_up(s.horizon + 1)
         self.state_stage = StateStage(s.state_iterations, s.Q_in, s.R_vis, self.models,
                                       s.state_bearing_weight)
         self._Rinv = np.linalg.inv(s.R_vis)

@@ -83,6 +83,11 @@ class LandmarkStage:
         self._pool = ThreadPoolExecutor(max_workers=self.workers,
                                         thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
 
+    def warm_up(self, max_window: int) -> None:
+        """Build the solvers of every window length 1..max_window now, not on a tick."""
+        for window in range(1, max_window + 1):
+            self.mapped(window)
+
     def mapped(self, window: int) -> BufferedFunction:
         """The solver for one window length, mapped over a chunk (built once, then reused)."""
         f = self._mapped.get(window)
