@@ -26,6 +26,7 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
 
   <!-- Third-party Python (rosdep keys from ros/rosdistro rosdep/python.yaml). -->
   <exec_depend>python3-numpy</exec_depend>

@@ -54,14 +54,13 @@ class BcdMhe:
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = s = settings or EstimatorSettings()
-        self.models = Models(s.robot, s.dt_odo, s.m)
+        self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo)
         self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
-                                            s.chunk_size, s.workers)
-        # Every problem shape is built here, so no tick pays for a CasADi build.
-        self.landmark_stage.warm_up(s.horizon + 1)
+                                            s.chunk_size, s.workers, s.horizon + 1,
+                                            s.compile_functions)
         self.state_stage = StateStage(s.state_iterations, s.Q_in, s.R_vis, self.models,
-                                      s.state_bearing_weight)
+                                      s.state_bearing_weight, s.compile_functions)
         self._Rinv = np.linalg.inv(s.R_vis)
         self.window = Window(s.horizon)
         # The landmark map, indexed in first-seen order (arrays grow by doubling).

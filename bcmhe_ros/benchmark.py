@@ -71,7 +71,8 @@ def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: 
     """Median wall time [s] of LandmarkStage.solve for one synthetic tick, and its result."""
     args = synthetic_landmark_tick(n_landmarks, settings.horizon + 1)
     stage = LandmarkStage(settings.landmark_iterations, settings.max_landmark_step,
-                          settings.chunk_size, workers)
+                          settings.chunk_size, workers, settings.horizon + 1,
+                          settings.compile_functions)
     try:
         out = stage.solve(*args)           # builds the function (excluded from timing)
         times = []
@@ -107,7 +108,7 @@ def main(argv=None):
     settings = EstimatorSettings(horizon=args.horizon)
     print(f"\n## Landmark stage alone: {args.landmarks} landmarks seen in one tick, "
           f"window {args.horizon + 1}, {settings.landmark_iterations} Gauss-Newton iterations, "
-          f"chunks of {settings.chunk_size}\n")
+          f"chunks of {settings.chunk_size}, compiled: {settings.compile_functions}\n")
     print("| workers | median [ms] | per landmark [us] | speed-up |")
     print("|---|---|---|---|")
     base = None

@@ -56,3 +56,56 @@ class BufferedFunction:
         if buf.ret() != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {buf.ret()})")
         return [o.reshape(shape, order="F").copy() for o, shape in zip(outs, self._shapes_out)]
+
+
+# --- compiled functions -----------------------------------------------------------------------
+CC_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+"""Flags of the C compiler. -ffp-contract=off: no fused multiply-add, so the compiled code
+rounds like the CasADi virtual machine and does not depend on the CPU's FMA support."""
+
+
+def cache_dir() -> str:
+    """Where compiled functions are kept: $BCMHE_CACHE_DIR, else ~/.cache/bcmhe_ros."""
+    import os
+
+    return os.environ.get("BCMHE_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "bcmhe_ros")
+
+
+def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
+    """`function` as C code compiled by the system C compiler and loaded back (``external``).
+
+    The shared object is cached under ``cache_dir()`` by a hash of the function, the CasADi
+    version and the flags, so it is compiled once per machine. Returns `function` itself when
+    disabled or when no C compiler works (the virtual machine then evaluates it, slower).
+    """
+    import hashlib
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    if not enabled:
+        return function
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        return function
+    key = hashlib.sha256((function.serialize() + ca.__version__ + " ".join(CC_FLAGS) + cc)
+                         .encode()).hexdigest()[:20]
+    name = function.name()
+    directory = cache_dir()
+    so = os.path.join(directory, f"{name}_{key}.so")
+    if not os.path.exists(so):
+        try:
+            os.makedirs(directory, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+                cg.add(function)
+                cg.generate(tmp + os.sep)
+                out = os.path.join(tmp, f"{name}.so")
+                subprocess.run([cc, *CC_FLAGS, os.path.join(tmp, f"{name}.c"), "-o", out, "-lm"],
+                               check=True, capture_output=True, timeout=300)
+                os.replace(out, so)      # atomic: concurrent processes never see half a file
+        except (OSError, subprocess.SubprocessError):
+            return function
+    return ca.external(name, so)

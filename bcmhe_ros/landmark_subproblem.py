@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction
+from .casadi_eval import BufferedFunction, compiled
 from .models import bearing
 
 
@@ -53,8 +53,8 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
 
     cost_only = ca.Function("cost", [ps, pm, Pinv, Z, Y, A, Rinv], [cost])
 
-    # Gauss-Newton with a monotone step choice: of the steps {1, 1/2, 1/4} x dp (dp capped
-    # at max_step) take the one of least cost, or stay if none decreases it. Plain GN can
+    # Gauss-Newton with a monotone step choice: of the steps {1, 1/2} x dp (dp capped at
+    # max_step) take the one of least cost, or stay if neither decreases it. Plain GN can
     # oscillate on these large-residual problems; this keeps every iteration a descent.
     p = p0
     for _ in range(iterations):
@@ -62,7 +62,7 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
         dp = -ca.solve(H, g)
         dp = dp * ca.fmin(1.0, max_step / (ca.norm_2(dp) + 1e-300))
         best_p, best_c = p, c0
-        for alpha in (0.25, 0.5, 1.0):
+        for alpha in (0.5, 1.0):
             cand = p + alpha * dp
             c = cost_only(cand, pm, Pinv, Z, Y, A, Rinv)
             better = c < best_c
@@ -73,45 +73,52 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
                        ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
 
 
-class LandmarkStage:
-    """Solves (P_k,l,j) for every landmark seen at tick k, chunk by chunk over a thread pool."""
+PAD = 8
+"""Chunks are padded to a multiple of this many landmarks."""
 
-    def __init__(self, iterations: int, max_step: float, chunk: int, workers: int):
+
+class LandmarkStage:
+    """Solves (P_k,l,j) for every landmark seen at tick k, chunk by chunk over a thread pool.
+
+    One solver is built for the full window of N+1 states (compiled to C when possible); a
+    shorter window (k < N) is padded with unseen slots, which add exact zeros, so the result
+    equals that of a solver built for the shorter window, bit for bit.
+    """
+
+    def __init__(self, iterations: int, max_step: float, chunk: int, workers: int,
+                 window: int, compile_functions: bool = True):
         self.iterations, self.max_step = int(iterations), float(max_step)
-        self.chunk, self.workers = int(chunk), int(workers)
-        self._mapped = {}  # window length -> Function mapped over `chunk` landmarks
+        self.chunk = max(PAD, -(-int(chunk) // PAD) * PAD)
+        self.workers, self.window = int(workers), int(window)
+        single = compiled(build_landmark_solver(self.window, self.iterations, self.max_step),
+                          compile_functions)
+        # Z (input 3) and Rinv (input 6) are shared by the whole chunk.
+        self._mapped = {n: BufferedFunction(single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []))
+                        for n in range(PAD, self.chunk + 1, PAD)}
         self._pool = ThreadPoolExecutor(max_workers=self.workers,
                                         thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
 
-    def warm_up(self, max_window: int) -> None:
-        """Build the solvers of every window length 1..max_window now, not on a tick."""
-        for window in range(1, max_window + 1):
-            self.mapped(window)
-
-    def mapped(self, window: int) -> BufferedFunction:
-        """The solver for one window length, mapped over a chunk (built once, then reused)."""
-        f = self._mapped.get(window)
-        if f is None:
-            single = build_landmark_solver(window, self.iterations, self.max_step)
-            # Z (input 3) and Rinv (input 6) are shared by the whole chunk.
-            f = BufferedFunction(single.map("landmark_chunk", "serial", self.chunk, [3, 6], []))
-            self._mapped[window] = f
-        return f
-
     def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
-        """Solve L independent landmark subproblems.
+        """Solve L independent landmark subproblems over a window of W <= N+1 states.
 
         p0, prior_mean: (L, 2); prior_info: (L, 2, 2); Z: (3, W); Y: (L, W, 2); A: (L, W).
         Returns p* (L, 2).
         """
         L = p0.shape[0]
-        W = Z.shape[1]
         if L == 0:
             return np.zeros((0, 2))
-        f = self.mapped(W)
+        W = self.window
+        w = Z.shape[1]
+        if w > W:
+            raise ValueError(f"window of {w} states, the solver was built for {W}")
+        if w < W:                          # pad the window: unseen slots at a copy of a state
+            Z = np.hstack([Z, np.repeat(Z[:, -1:], W - w, axis=1)])
+            Y = np.concatenate([Y, np.zeros((L, W - w, 2))], axis=1)
+            A = np.concatenate([A, np.zeros((L, W - w))], axis=1)
         C = self.chunk
-        n_chunks = -(-L // C)
-        pad = n_chunks * C - L
+        bounds = [(a, min(a + C, L)) for a in range(0, L, C)]
+        Lp = bounds[-1][0] + max(PAD, -(-(L - bounds[-1][0]) // PAD) * PAD)
+        pad = Lp - L
         # Padding rows: a unit prior and no measurement, so the padded solve is trivial.
         P0 = np.vstack([p0, np.zeros((pad, 2))]).T
         PM = np.vstack([prior_mean, np.zeros((pad, 2))]).T
@@ -122,17 +129,17 @@ class LandmarkStage:
         AA = np.concatenate([A, np.zeros((pad, W))], axis=0).reshape(1, -1)
         Zc = np.ascontiguousarray(Z, dtype=float)
         Rc = np.ascontiguousarray(Rinv, dtype=float)
+        bounds[-1] = (bounds[-1][0], Lp)
 
-        def run(c):
-            a, b = c * C, (c + 1) * C
-            out = f(P0[:, a:b], PM[:, a:b], PI[:, 2 * a:2 * b], Zc,
-                    YY[:, W * a:W * b], AA[:, W * a:W * b], Rc)
-            return out[0]
+        def run(bound):
+            a, b = bound
+            return self._mapped[b - a](P0[:, a:b], PM[:, a:b], PI[:, 2 * a:2 * b], Zc,
+                                       YY[:, W * a:W * b], AA[:, W * a:W * b], Rc)[0]
 
-        if self._pool is None or n_chunks == 1:
-            results = [run(c) for c in range(n_chunks)]
+        if self._pool is None or len(bounds) == 1:
+            results = [run(b) for b in bounds]
         else:
-            results = list(self._pool.map(run, range(n_chunks)))
+            results = list(self._pool.map(run, bounds))
         return np.hstack(results).T[:L]
 
     def close(self):

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction
+from .casadi_eval import BufferedFunction, compiled
 
 BATCH_BUCKET = 16
 """Batched model evaluations are padded to a multiple of this many columns."""
@@ -82,7 +82,7 @@ class Models:
     All CasADi functions are built once here; the estimator reuses them every tick.
     """
 
-    def __init__(self, robot: RobotParams, dt_odo: float, m: int):
+    def __init__(self, robot: RobotParams, dt_odo: float, m: int, compile_functions: bool = False):
         if not (dt_odo > 0.0):
             raise ValueError(f"dt_odo must be > 0, got {dt_odo!r}")
         if int(m) != m or m < 1:
@@ -124,8 +124,10 @@ class Models:
         self.h_jac = ca.Function("h_jac", [z, l], [y, ca.jacobian(y, z), ca.jacobian(y, l)],
                                  ["z", "l"], ["y", "H_z", "H_l"])
 
-        self._predict_fast = BufferedFunction(self.predict)
+        # numpy fast paths, compiled to C when asked (casadi_eval.compiled)
+        self._predict_fast = BufferedFunction(compiled(self.predict, compile_functions))
         self._f_dis_fast = BufferedFunction(self.f_dis)
+        self._h_jac_fast = compiled(self.h_jac, compile_functions)
         self._h_jac_maps = {}
 
     # numpy conveniences -------------------------------------------------------------------
@@ -149,7 +151,7 @@ class Models:
         cap = max(BATCH_BUCKET, -(-n // BATCH_BUCKET) * BATCH_BUCKET)
         f = self._h_jac_maps.get(cap)
         if f is None:
-            f = self._h_jac_maps[cap] = BufferedFunction(self.h_jac.map(cap, "serial"))
+            f = self._h_jac_maps[cap] = BufferedFunction(self._h_jac_fast.map(cap, "serial"))
         Zp = np.zeros((cap, 3))
         Lp = np.zeros((cap, 2))
         Lp[:, 0] = 1.0                      # padding: a landmark 1 m ahead, far from singular

@@ -80,8 +80,11 @@ class EstimatorSettings:
     # -- execution --------------------------------------------------------------------------
     workers: int = 1
     """Threads that solve landmark subproblems; results are identical for any count."""
-    chunk_size: int = 8
-    """Landmarks per CasADi call (a fixed batch shape; a worker takes whole chunks)."""
+    chunk_size: int = 64
+    """Most landmarks per CasADi call (a worker takes whole chunks; rounded up to 8)."""
+    compile_functions: bool = True
+    """Compile the CasADi functions to C with the system compiler (cached in
+    ~/.cache/bcmhe_ros); false, or no compiler, runs CasADi's virtual machine (~5x slower)."""
 
     def __post_init__(self):
         errors = []
@@ -125,8 +128,9 @@ class EstimatorSettings:
             ratio = self.dt_vis / self.dt_odo
             if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
                 errors.append(f"dt_vis ({self.dt_vis}) must be an integer multiple of dt_odo ({self.dt_odo})")
-        if not isinstance(self.arrival_state_correction, (bool, np.bool_)):
-            errors.append(f"arrival_state_correction must be true or false, got {self.arrival_state_correction!r}")
+        for name in ("arrival_state_correction", "compile_functions"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                errors.append(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.state_bearing_weight not in BEARING_WEIGHTS:
             errors.append(f"state_bearing_weight must be one of {BEARING_WEIGHTS}, got {self.state_bearing_weight!r}")
         if errors:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction
+from .casadi_eval import BufferedFunction, compiled
 from .models import bearing
 
 BUCKET = 64
@@ -63,7 +63,7 @@ class StateStage:
     """
 
     def __init__(self, iterations: int, Q_in: np.ndarray, R_vis: np.ndarray, models=None,
-                 bearing_weight: str = "paper"):
+                 bearing_weight: str = "paper", compile_functions: bool = True):
         self.iterations = int(iterations)
         self.R_vis = np.asarray(R_vis, float)
         self.S_in = sqrt_information(Q_in)
@@ -71,8 +71,9 @@ class StateStage:
         self.S_vis = sqrt_information(R_vis)
         self.models = models
         self.bearing_weight = bearing_weight
-        self._block = build_bearing_block()
+        self._block = compiled(build_bearing_block(), compile_functions)
         self._maps = {}
+        self._inertial_H = {}
 
     def mapped(self, n: int) -> BufferedFunction:
         f = self._maps.get(n)
@@ -89,6 +90,20 @@ class StateStage:
         info = np.linalg.inv(self.R_vis + Hl @ P_ll @ np.swapaxes(Hl, 1, 2))
         return np.swapaxes(np.linalg.cholesky(0.5 * (info + np.swapaxes(info, 1, 2))), 1, 2)
 
+    def _inertial_hessian(self, W: int) -> np.ndarray:
+        """The constant normal-matrix part of the inertial links d_l (cached per W)."""
+        H = self._inertial_H.get(W)
+        if H is None:
+            H = np.zeros((3 * W, 3 * W))
+            for l in range(W - 1):
+                a, b = slice(3 * l, 3 * l + 3), slice(3 * l + 3, 3 * l + 6)
+                H[a, a] += self.I_in
+                H[b, b] += self.I_in
+                H[a, b] -= self.I_in
+                H[b, a] -= self.I_in
+            self._inertial_H[W] = H
+        return H
+
     def solve(self, Z0, z_prior, P_prior, U, frames):
         """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll (n,2,2)).
 
@@ -96,56 +111,47 @@ class StateStage:
         """
         W = Z0.shape[0]
         U = np.asarray(U, float).reshape(-1, 3)
-        t_of = np.concatenate([np.full(len(f[0]), l, dtype=np.int64) for l, f in enumerate(frames)])
+        counts = np.array([len(f[0]) for f in frames], dtype=np.int64)
+        t_of = np.repeat(np.arange(W), counts)
         n = t_of.size
         cap = max(BUCKET, -(-n // BUCKET) * BUCKET)
         Lb = np.zeros((cap, 2))
         Yb = np.zeros((cap, 2))
         Ab = np.zeros((1, cap))
-        Pb = np.zeros((n, 2, 2))
         if n:
             Lb[:n] = np.concatenate([f[0] for f in frames])
             Yb[:n] = np.concatenate([f[1] for f in frames])
-            Pb[:] = np.concatenate([f[2] for f in frames])
         Ab[0, :n] = 1.0
         Sb = np.zeros((cap, 2, 2))
-        Sb[:n] = self._weights(Z0[t_of], Lb[:n], Pb)
         Sb[n:] = np.eye(2)
+        if n:
+            Sb[:n] = self._weights(Z0[t_of], Lb[:n], np.concatenate([f[2] for f in frames]))
         S_cols = Sb.transpose(1, 0, 2).reshape(2, -1)
+        # seg sums the per-bearing Gauss-Newton blocks of each window state (padding: none).
+        seg = np.zeros((W, cap))
+        seg[t_of, np.arange(n)] = 1.0
+        t_pad = np.concatenate([t_of, np.zeros(cap - n, dtype=np.int64)])
         f = self.mapped(cap)
         I_prior = np.linalg.inv(P_prior)
         I_prior = 0.5 * (I_prior + I_prior.T)
-        # Constant part of the normal matrix: prior on zeta_0, inertial links d_l.
-        H0 = np.zeros((3 * W, 3 * W))
+        H0 = self._inertial_hessian(W).copy()
         H0[:3, :3] += I_prior
-        for l in range(W - 1):
-            a, b = slice(3 * l, 3 * l + 3), slice(3 * l + 3, 3 * l + 6)
-            H0[a, a] += self.I_in
-            H0[b, b] += self.I_in
-            H0[a, b] -= self.I_in
-            H0[b, a] -= self.I_in
+        diag = np.arange(W)
         Z = np.array(Z0, dtype=float)
-        t_pad = np.concatenate([t_of, np.zeros(cap - n, dtype=np.int64)])
         cost = np.nan
         for _ in range(self.iterations):
-            JtJ, Jtr, c = f(np.ascontiguousarray(Z[t_pad].T), Lb.T, Yb.T, Ab, S_cols)
-            JtJ = JtJ.reshape(3, cap, 3).transpose(1, 0, 2)[:n]
-            Jtr = Jtr.T[:n]
+            JtJ, Jtr, c = f(Z[t_pad].T, Lb.T, Yb.T, Ab, S_cols)
+            blocks = seg @ JtJ.reshape(3, cap, 3).transpose(1, 0, 2).reshape(cap, 9)
+            g = seg @ Jtr.T
             H = H0.copy()
-            g = np.zeros((W, 3))
-            blocks = np.zeros((W, 3, 3))
-            np.add.at(blocks, t_of, JtJ)
-            np.add.at(g, t_of, Jtr)
-            for l in range(W):
-                H[3 * l:3 * l + 3, 3 * l:3 * l + 3] += blocks[l]
-            # prior and inertial residuals, gradient J^T r in the same sign convention
+            H.reshape(W, 3, W, 3)[diag, :, diag, :] += blocks.reshape(W, 3, 3)
+            # prior and inertial residuals: gradient J^T r in the same sign convention
             e0 = Z[0] - z_prior
             g[0] += I_prior @ e0
             d = Z[1:] - Z[:-1] - U
             gd = d @ self.I_in.T
             g[1:] += gd
             g[:-1] -= gd
-            cost = float(np.sum(c)) + float(e0 @ I_prior @ e0) + float(np.einsum("li,ij,lj->", d, self.I_in, d))
-            dx = np.linalg.solve(H, -g.reshape(-1))
-            Z = Z + dx.reshape(W, 3)
+            cost = float(np.sum(c)) + float(e0 @ I_prior @ e0) + float(np.sum(gd * d))
+            Z = Z + np.linalg.solve(H, -g.reshape(-1)).reshape(W, 3)
         return Z, cost

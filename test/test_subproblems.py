@@ -25,7 +25,7 @@ def test_landmark_subproblem_reaches_the_scipy_optimum():
     the estimator runs 3 per tick, warm-started at the previous tick's estimate."""
     p0, prior_mean, prior_info, Z, Y, A, Rinv = synthetic_landmark_tick(20, 11, seed=3)
     A[::3, ::2] = 0.0                                  # some landmarks unseen at some ticks
-    stage = LandmarkStage(iterations=60, max_step=1.0, chunk=8, workers=1)
+    stage = LandmarkStage(iterations=60, max_step=1.0, chunk=8, workers=1, window=11)
     p = stage.solve(p0, prior_mean, prior_info, Z, Y, A, Rinv)
     Sr = np.linalg.cholesky(Rinv).T
     for i in range(20):
@@ -43,15 +43,31 @@ def test_landmark_subproblem_reaches_the_scipy_optimum():
 def test_landmark_stage_identical_for_any_worker_count_and_chunk_padding():
     args = synthetic_landmark_tick(203, 11, seed=1)
     outs = []
-    for workers in (1, 2, 3):
-        stage = LandmarkStage(3, 1.0, chunk=8, workers=workers)
+    for workers, chunk in ((1, 64), (2, 64), (3, 8), (2, 24)):
+        stage = LandmarkStage(3, 1.0, chunk=chunk, workers=workers, window=11)
         outs.append(stage.solve(*args))
         stage.close()
-    assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
+    for other in outs[1:]:
+        assert np.array_equal(outs[0], other)
     # a landmark's result does not depend on which other landmarks share its chunk
-    stage = LandmarkStage(3, 1.0, chunk=8, workers=1)
+    stage = LandmarkStage(3, 1.0, chunk=8, workers=1, window=11)
     sub = [a[5:17] if a.ndim and a.shape[0] == 203 else a for a in args]
     assert np.array_equal(stage.solve(*sub), outs[0][5:17])
+
+
+def test_compiled_solver_equals_the_casadi_virtual_machine_bit_for_bit():
+    args = synthetic_landmark_tick(50, 11, seed=2)
+    vm = LandmarkStage(3, 1.0, chunk=16, workers=1, window=11, compile_functions=False)
+    cc = LandmarkStage(3, 1.0, chunk=16, workers=1, window=11, compile_functions=True)
+    assert np.array_equal(vm.solve(*args), cc.solve(*args))
+
+
+def test_short_window_is_padded_without_changing_the_result():
+    """While k < N the window is shorter: padding with unseen slots adds exact zeros."""
+    p0, pm, pi, Z, Y, A, R = synthetic_landmark_tick(20, 4, seed=6)
+    short = LandmarkStage(3, 1.0, chunk=8, workers=1, window=4).solve(p0, pm, pi, Z, Y, A, R)
+    padded = LandmarkStage(3, 1.0, chunk=8, workers=1, window=11).solve(p0, pm, pi, Z, Y, A, R)
+    assert np.array_equal(short, padded)
 
 
 def test_state_subproblem_reaches_the_scipy_optimum():
