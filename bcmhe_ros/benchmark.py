@@ -4,6 +4,7 @@
    ``BcdMhe.step`` call alone (simulation and scoring are outside the timed region).
 2. The landmark stage alone, (P_k,l,j) for L landmarks seen at once in one synthetic tick,
    at 1 and 2 worker threads, with a check that both give bit-identical estimates.
+3. The solver choice: CasADi's IPOPT and sqpmethod against our Gauss-Newton on one problem.
 
     python -m bcmhe_ros.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
 """
@@ -17,7 +18,6 @@ import time
 import numpy as np
 
 from .landmark_subproblem import LandmarkStage
-from .models import bearing  # noqa: F401  (documents that the stage uses eq:bearing)
 from .settings import EstimatorSettings
 
 
@@ -85,6 +85,56 @@ def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: 
     return float(np.median(times)), out
 
 
+def solver_choice(n_landmarks: int = 30, window: int = 11, iterations: int = 3):
+    """Wall time per landmark subproblem [us] of CasADi's NLP solvers and of ours, same problem.
+
+    IPOPT and sqpmethod (qrqp) are given the same (P_k,l,j) cost with exact derivatives and
+    `iterations` iterations (IPOPT also to convergence); ours is the unrolled Gauss-Newton of
+    landmark_subproblem, compiled and batched as the estimator runs it.
+    """
+    import casadi as ca
+
+    from .models import bearing as h
+
+    p0, pm, pi, Z, Y, A, Rinv = synthetic_landmark_tick(n_landmarks, window, seed=1)
+    p = ca.SX.sym("p", 2)
+    par = ca.SX.sym("par", 6 + 5 * window)
+    Pi = ca.reshape(par[2:6], 2, 2)
+    Zs = ca.reshape(par[6:6 + 3 * window], 3, window)
+    Ys = ca.reshape(par[6 + 3 * window:], 2, window)
+    cost = (p - par[0:2]).T @ Pi @ (p - par[0:2])
+    for w in range(window):
+        r = Ys[:, w] - h(Zs[:, w], p)
+        cost += r.T @ Rinv @ r
+    nlp = {"x": p, "p": par, "f": cost}
+    quiet = {"print_time": False}
+    candidates = {
+        f"IPOPT, {iterations} iterations": ("ipopt", {**quiet, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                                                      "ipopt.max_iter": iterations}),
+        "IPOPT, to convergence": ("ipopt", {**quiet, "ipopt.print_level": 0, "ipopt.sb": "yes"}),
+        f"sqpmethod + qrqp, {iterations} iterations": (
+            "sqpmethod", {**quiet, "qpsol": "qrqp", "print_header": False, "print_iteration": False,
+                          "print_status": False, "max_iter": iterations,
+                          "qpsol_options": {"print_iter": False, "print_header": False}}),
+    }
+    out = {}
+    for label, (plugin, opts) in candidates.items():
+        solver = ca.nlpsol("landmark_nlp", plugin, nlp, opts)
+        t = time.perf_counter()
+        for i in range(n_landmarks):
+            solver(x0=p0[i], p=np.concatenate([pm[i], pi[i].ravel(order="F"), Z.ravel(order="F"),
+                                               Y[i].T.ravel(order="F")]))
+        out[label] = (time.perf_counter() - t) / n_landmarks * 1e6
+    stage = LandmarkStage(iterations, 1.0, 64, 1, window, True)
+    stage.solve(p0, pm, pi, Z, Y, A, Rinv)
+    t = time.perf_counter()
+    for _ in range(50):
+        stage.solve(p0, pm, pi, Z, Y, A, Rinv)
+    out[f"ours: unrolled Gauss-Newton, {iterations} iterations, compiled, batched"] = \
+        (time.perf_counter() - t) / 50 / n_landmarks * 1e6
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -122,6 +172,12 @@ def main(argv=None):
         print(f"| {workers} | {t * 1e3:.2f} | {t / args.landmarks * 1e6:.1f} | {base / t:.2f}x |"
               + ("" if identical else "  <- NOT bit-identical to 1 worker!"))
     print(f"\nestimates bit-identical across worker counts: {identical}")
+
+    print("\n## Solver choice for (P_k,l,j): wall time per landmark subproblem\n")
+    print("| solver | us per subproblem |")
+    print("|---|---|")
+    for label, us in solver_choice(window=args.horizon + 1).items():
+        print(f"| {label} | {us:.1f} |")
     return 0
 
 

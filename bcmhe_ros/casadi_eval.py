@@ -57,6 +57,12 @@ class BufferedFunction:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {buf.ret()})")
         return [o.reshape(shape, order="F").copy() for o, shape in zip(outs, self._shapes_out)]
 
+    def call_into(self, inputs, outputs):
+        """Evaluate on arrays whose memory already holds the column-major nonzeros."""
+        res = self(*[np.ravel(a, order="K") for a in inputs])
+        for dst, r in zip(outputs, res):
+            dst.reshape(-1)[:] = r.ravel(order="F")
+
 
 # --- compiled functions -----------------------------------------------------------------------
 CC_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
@@ -72,12 +78,11 @@ def cache_dir() -> str:
         os.path.expanduser("~"), ".cache", "bcmhe_ros")
 
 
-def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
-    """`function` as C code compiled by the system C compiler and loaded back (``external``).
+def compile_shared_object(function: ca.Function):
+    """Path of `function` generated as C and compiled to a shared object, or None.
 
-    The shared object is cached under ``cache_dir()`` by a hash of the function, the CasADi
-    version and the flags, so it is compiled once per machine. Returns `function` itself when
-    disabled or when no C compiler works (the virtual machine then evaluates it, slower).
+    Cached under ``cache_dir()`` by a hash of the function, the CasADi version, the compiler
+    and the flags, so each function is compiled once per machine. None when no C compiler works.
     """
     import hashlib
     import os
@@ -85,11 +90,9 @@ def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
     import subprocess
     import tempfile
 
-    if not enabled:
-        return function
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
-        return function
+        return None
     key = hashlib.sha256((function.serialize() + ca.__version__ + " ".join(CC_FLAGS) + cc)
                          .encode()).hexdigest()[:20]
     name = function.name()
@@ -107,5 +110,116 @@ def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
                                check=True, capture_output=True, timeout=300)
                 os.replace(out, so)      # atomic: concurrent processes never see half a file
         except (OSError, subprocess.SubprocessError):
-            return function
-    return ca.external(name, so)
+            return None
+    return so
+
+
+def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
+    """`function` compiled to C and loaded back as a CasADi ``external`` (same signature).
+
+    Returns `function` itself when disabled or when no C compiler works (CasADi's virtual
+    machine then evaluates it, ~5x slower).
+    """
+    so = compile_shared_object(function) if enabled else None
+    return function if so is None else ca.external(function.name(), so)
+
+
+class NativeFunction:
+    """A compiled CasADi function called through ctypes, which releases the GIL.
+
+    CasADi's own Python call holds the GIL while a compiled (external) function runs, and its
+    ``map(..., 'thread')`` was slower than serial here; a ctypes call into the generated C lets
+    worker threads really run in parallel. Each thread has its own work vectors. Same inputs
+    and outputs as ``BufferedFunction``; falls back to it when nothing can be compiled.
+    """
+
+    def __new__(cls, function: ca.Function, enabled: bool = True):
+        so = compile_shared_object(function) if enabled else None
+        if so is None:
+            return BufferedFunction(function)
+        self = super().__new__(cls)
+        self._init(function, so)
+        return self
+
+    def _init(self, function, so):
+        import ctypes
+
+        for i in range(function.n_in()):
+            if not function.sparsity_in(i).is_dense():
+                raise ValueError(f"{function.name()}: input {i} must be dense")
+        for i in range(function.n_out()):
+            if not function.sparsity_out(i).is_dense():
+                raise ValueError(f"{function.name()}: output {i} must be dense")
+        self.function = function
+        lib = ctypes.CDLL(so)
+        name = function.name()
+        if getattr(lib, f"{name}_casadi_int_size", None) is not None:
+            int_size = lib[f"{name}_casadi_int_size"]()
+        else:
+            int_size = ctypes.sizeof(ctypes.c_longlong)
+        cint = {4: ctypes.c_int32, 8: ctypes.c_int64}[int_size]
+        sizes = [cint() for _ in range(4)]
+        lib[f"{name}_work"](*[ctypes.byref(v) for v in sizes])
+        self._sz_arg, self._sz_res, self._sz_iw, self._sz_w = (int(v.value) for v in sizes)
+        self._eval = lib[name]
+        self._eval.restype = ctypes.c_int
+        self._ctypes, self._cint = ctypes, cint
+        self._lib = lib
+        self._n_in = [function.nnz_in(i) for i in range(function.n_in())]
+        self._shapes_out = [function.size_out(i) for i in range(function.n_out())]
+        self._local = threading.local()
+
+    def _slot(self):
+        slot = getattr(self._local, "slot", None)
+        if slot is None:
+            ct = self._ctypes
+            dbl_p = ct.POINTER(ct.c_double)
+            ins = [np.zeros(n) for n in self._n_in]
+            outs = [np.zeros(int(np.prod(s))) for s in self._shapes_out]
+            arg = (dbl_p * max(self._sz_arg, 1))()
+            res = (dbl_p * max(self._sz_res, 1))()
+            for i, a in enumerate(ins):
+                arg[i] = a.ctypes.data_as(dbl_p)
+            for i, a in enumerate(outs):
+                res[i] = a.ctypes.data_as(dbl_p)
+            iw = (self._cint * max(self._sz_iw, 1))()
+            w = (ct.c_double * max(self._sz_w, 1))()
+            slot = self._local.slot = (ins, outs, arg, res, iw, w)
+        return slot
+
+    def call_into(self, inputs, outputs):
+        """Evaluate in place, without copies: each array is C-contiguous and its memory is
+        the column-major nonzeros of that input/output (e.g. a row slice of a bigger array)."""
+        ins, outs, arg, res, iw, w = self._slot()
+        dbl_p = self._ctypes.POINTER(self._ctypes.c_double)
+        for i, a in enumerate(inputs):
+            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != self._n_in[i]:
+                raise ValueError(f"{self.function.name()}: input {i} must be {self._n_in[i]} contiguous doubles")
+            arg[i] = a.ctypes.data_as(dbl_p)
+        for i, a in enumerate(outputs):
+            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != outs[i].size:
+                raise ValueError(f"{self.function.name()}: output {i} must be {outs[i].size} contiguous doubles")
+            res[i] = a.ctypes.data_as(dbl_p)
+        try:
+            code = self._eval(arg, res, iw, w, 0)
+        finally:                           # back to the slot's own buffers for __call__
+            for i, a in enumerate(ins):
+                arg[i] = a.ctypes.data_as(dbl_p)
+            for i, a in enumerate(outs):
+                res[i] = a.ctypes.data_as(dbl_p)
+        if code != 0:
+            raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
+
+    def __call__(self, *args):
+        ins, outs, arg, res, iw, w = self._slot()
+        if len(args) != len(ins):
+            raise TypeError(f"{self.function.name()} takes {len(ins)} inputs, got {len(args)}")
+        for dst, a in zip(ins, args):
+            a = np.asarray(a, dtype=float)
+            if a.size != dst.size:
+                raise ValueError(f"{self.function.name()}: input of {a.size} values, expected {dst.size}")
+            dst[:] = a.ravel(order="F")
+        code = self._eval(arg, res, iw, w, 0)
+        if code != 0:
+            raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
+        return [o.reshape(shape, order="F").copy() for o, shape in zip(outs, self._shapes_out)]

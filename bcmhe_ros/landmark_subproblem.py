@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction, compiled
+from .casadi_eval import NativeFunction
 from .models import bearing
 
 
@@ -73,8 +73,9 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
                        ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
 
 
-PAD = 8
-"""Chunks are padded to a multiple of this many landmarks."""
+CHUNK_SIZES = (8, 16, 32, 64)
+"""Compiled batch sizes: a tick's landmarks are cut into chunks of the largest size, and the
+rest goes to the smallest size that holds it (padding with trivial problems)."""
 
 
 class LandmarkStage:
@@ -88,13 +89,15 @@ class LandmarkStage:
     def __init__(self, iterations: int, max_step: float, chunk: int, workers: int,
                  window: int, compile_functions: bool = True):
         self.iterations, self.max_step = int(iterations), float(max_step)
-        self.chunk = max(PAD, -(-int(chunk) // PAD) * PAD)
+        self.sizes = tuple(n for n in CHUNK_SIZES if n <= max(int(chunk), CHUNK_SIZES[0]))
+        self.chunk = self.sizes[-1]
         self.workers, self.window = int(workers), int(window)
-        single = compiled(build_landmark_solver(self.window, self.iterations, self.max_step),
-                          compile_functions)
-        # Z (input 3) and Rinv (input 6) are shared by the whole chunk.
-        self._mapped = {n: BufferedFunction(single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []))
-                        for n in range(PAD, self.chunk + 1, PAD)}
+        single = build_landmark_solver(self.window, self.iterations, self.max_step)
+        # Z (input 3) and Rinv (input 6) are shared by the whole chunk. Each chunk size is one
+        # compiled function, called through ctypes so worker threads run in parallel.
+        self._mapped = {n: NativeFunction(single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []),
+                                          compile_functions)
+                        for n in self.sizes}
         self._pool = ThreadPoolExecutor(max_workers=self.workers,
                                         thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
 
@@ -117,30 +120,38 @@ class LandmarkStage:
             A = np.concatenate([A, np.zeros((L, W - w))], axis=1)
         C = self.chunk
         bounds = [(a, min(a + C, L)) for a in range(0, L, C)]
-        Lp = bounds[-1][0] + max(PAD, -(-(L - bounds[-1][0]) // PAD) * PAD)
-        pad = Lp - L
-        # Padding rows: a unit prior and no measurement, so the padded solve is trivial.
-        P0 = np.vstack([p0, np.zeros((pad, 2))]).T
-        PM = np.vstack([prior_mean, np.zeros((pad, 2))]).T
-        PI = np.concatenate([prior_info, np.broadcast_to(np.eye(2), (pad, 2, 2))], axis=0)
-        PI = PI.transpose(1, 0, 2).reshape(2, -1)          # [info_0 | info_1 | ...]
-        YY = np.concatenate([Y, np.zeros((pad, W, 2))], axis=0)
-        YY = YY.transpose(2, 0, 1).reshape(2, -1)           # per landmark W columns
-        AA = np.concatenate([A, np.zeros((pad, W))], axis=0).reshape(1, -1)
-        Zc = np.ascontiguousarray(Z, dtype=float)
-        Rc = np.ascontiguousarray(Rinv, dtype=float)
+        rest = L - bounds[-1][0]
+        Lp = bounds[-1][0] + min(n for n in self.sizes if n >= rest)
         bounds[-1] = (bounds[-1][0], Lp)
+        # Landmark-major C-order arrays: their memory is the column-major layout of the mapped
+        # inputs, so a chunk is a row slice passed to the compiled code without a copy.
+        # Padding rows: a unit prior and no measurement, so the padded solve is trivial.
+        P0 = np.zeros((Lp, 2))
+        P0[:L] = p0
+        PM = np.zeros((Lp, 2))
+        PM[:L] = prior_mean
+        PI = np.empty((Lp, 2, 2))
+        PI[:L] = np.swapaxes(prior_info, 1, 2)             # column-major 2x2 blocks
+        PI[L:] = np.eye(2)
+        YY = np.zeros((Lp, W, 2))
+        YY[:L] = Y
+        AA = np.zeros((Lp, W))
+        AA[:L] = A
+        Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)   # (W, 3): column-major 3xW
+        Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
+        out = np.empty((Lp, 2))
 
         def run(bound):
             a, b = bound
-            return self._mapped[b - a](P0[:, a:b], PM[:, a:b], PI[:, 2 * a:2 * b], Zc,
-                                       YY[:, W * a:W * b], AA[:, W * a:W * b], Rc)[0]
+            self._mapped[b - a].call_into([P0[a:b], PM[a:b], PI[a:b], Zc, YY[a:b], AA[a:b], Rc],
+                                          [out[a:b]])
 
         if self._pool is None or len(bounds) == 1:
-            results = [run(b) for b in bounds]
+            for bound in bounds:
+                run(bound)
         else:
-            results = list(self._pool.map(run, bounds))
-        return np.hstack(results).T[:L]
+            list(self._pool.map(run, bounds))
+        return out[:L].copy()
 
     def close(self):
         if self._pool is not None:

@@ -11,6 +11,7 @@
 Jacobians are CasADi's (``Models.h_jac_batch``). This module never imports rclpy.
 
     python -m bcmhe_ros.peers [--scenario circle] [--seeds 5]
+    python -m bcmhe_ros.peers --scaling 100 300 1000      # time per tick as the map grows
 """
 from __future__ import annotations
 
@@ -207,11 +208,60 @@ def compare(scenario: str, seed: int):
     return out, len(ticks)
 
 
+def scaling(counts, duration: float = 10.0, seed: int = 0):
+    """Per-tick wall time [ms] (median) of BCD-MHE and joint EKF-SLAM on denser circle maps."""
+    from sim_ros import Simulator, load_scenario
+
+    from .algorithm import BcdMhe
+    from .evaluation import settings_for_scenario
+
+    rows = []
+    for J in counts:
+        cfg = load_scenario("circle", overrides={"duration": duration, "landmarks.count": int(J)})
+        ticks = Simulator(cfg, seed=seed).run()
+        seen = np.mean([t.bearings.ids.size for t in ticks])
+        lat = {}
+        for workers in (1, 2):
+            with BcdMhe(settings_for_scenario(cfg, workers=workers)) as est:
+                times = []
+                for t in ticks:
+                    y = t.bearings
+                    t0 = time.perf_counter()
+                    if t.k == 0:
+                        est.start(y.stamp_ns, y.ids, y.bearings)
+                    else:
+                        est.step(y.stamp_ns, np.stack([o.omega for o in t.odometry]), t.inertial.delta,
+                                 y.ids, y.bearings)
+                    times.append(time.perf_counter() - t0)
+            lat[workers] = np.median(times[1:]) * 1e3
+        ekf = JointEkfSlam(settings_for_scenario(cfg))
+        times = []
+        for t in ticks:
+            t0 = time.perf_counter()
+            if t.k == 0:
+                ekf.start(t.bearings.ids, t.bearings.bearings)
+            else:
+                ekf.step(t.inertial.delta, t.bearings.ids, t.bearings.bearings)
+            times.append(time.perf_counter() - t0)
+        rows.append((int(J), seen, len(ekf.index), lat[1], lat[2], np.median(times[1:]) * 1e3))
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="peers", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenario", nargs="+", default=["circle", "straight", "snake"])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--scaling", type=int, nargs="*", default=None, metavar="J",
+                        help="instead: per-tick time on circle maps of J landmarks (10 s runs)")
     args = parser.parse_args(argv)
+    if args.scaling:
+        print("| landmarks J | seen per tick | in the map at the end | BCD-MHE 1 worker [ms] | "
+              "BCD-MHE 2 workers [ms] | joint EKF-SLAM [ms] |")
+        print("|---|---|---|---|---|---|")
+        for J, seen, known, a, b, e in scaling(args.scaling):
+            print(f"| {J} | {seen:.0f} | {known} | {a:.2f} | {b:.2f} | {e:.2f} |")
+        print("\nmedian wall time per tick over a 10 s circle run, seed 0")
+        return 0
     print("| scenario | method | final pos [m] | mean pos [m] | final heading [rad] | "
           "final landmark [m] | wall time per tick [ms] |")
     print("|---|---|---|---|---|---|---|")

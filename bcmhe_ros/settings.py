@@ -81,7 +81,7 @@ class EstimatorSettings:
     workers: int = 1
     """Threads that solve landmark subproblems; results are identical for any count."""
     chunk_size: int = 64
-    """Most landmarks per CasADi call (a worker takes whole chunks; rounded up to 8)."""
+    """Most landmarks per compiled call: 8, 16, 32 or 64 (a worker takes whole chunks)."""
     compile_functions: bool = True
     """Compile the CasADi functions to C with the system compiler (cached in
     ~/.cache/bcmhe_ros); false, or no compiler, runs CasADi's virtual machine (~5x slower)."""
