@@ -14,16 +14,20 @@ import casadi as ca
 import numpy as np
 
 
+def _require_dense(function: ca.Function) -> None:
+    """Our fast paths move plain column-major arrays: every input and output must be dense."""
+    for kind, n, sparsity in (("input", function.n_in(), function.sparsity_in),
+                              ("output", function.n_out(), function.sparsity_out)):
+        for i in range(n):
+            if not sparsity(i).is_dense():
+                raise ValueError(f"{function.name()}: {kind} {i} must be dense")
+
+
 class BufferedFunction:
     """A CasADi Function evaluated on numpy arrays through per-thread FunctionBuffers."""
 
     def __init__(self, function: ca.Function):
-        for i in range(function.n_out()):
-            if not function.sparsity_out(i).is_dense():
-                raise ValueError(f"{function.name()}: output {i} must be dense")
-        for i in range(function.n_in()):
-            if not function.sparsity_in(i).is_dense():
-                raise ValueError(f"{function.name()}: input {i} must be dense")
+        _require_dense(function)
         self.function = function
         self._shapes_out = [function.size_out(i) for i in range(function.n_out())]
         self._local = threading.local()
@@ -144,12 +148,7 @@ class NativeFunction:
     def _init(self, function, so):
         import ctypes
 
-        for i in range(function.n_in()):
-            if not function.sparsity_in(i).is_dense():
-                raise ValueError(f"{function.name()}: input {i} must be dense")
-        for i in range(function.n_out()):
-            if not function.sparsity_out(i).is_dense():
-                raise ValueError(f"{function.name()}: output {i} must be dense")
+        _require_dense(function)
         self.function = function
         lib = ctypes.CDLL(so)
         name = function.name()

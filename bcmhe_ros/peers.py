@@ -89,6 +89,21 @@ class JointEkfSlam:
         return {j: self.x[c:c + 2].copy() for j, c in self.index.items()}
 
 
+def run_joint_ekf(ticks, settings: EstimatorSettings):
+    """Run JointEkfSlam over simulator ticks; returns it, the poses (K, 3) and per-tick seconds."""
+    ekf = JointEkfSlam(settings)
+    poses, times = [], []
+    for t in ticks:
+        t0 = time.perf_counter()
+        if t.k == 0:
+            ekf.start(t.bearings.ids, t.bearings.bearings)
+        else:
+            ekf.step(t.inertial.delta, t.bearings.ids, t.bearings.bearings)
+        times.append(time.perf_counter() - t0)
+        poses.append(ekf.pose)
+    return ekf, np.array(poses), np.array(times)
+
+
 def full_information_smoother(ticks, settings: EstimatorSettings, init_poses=None):
     """Batch least squares over every pose and landmark of a run (P_k,ba with N = k).
 
@@ -191,17 +206,8 @@ def compare(scenario: str, seed: int):
         out[f"BCD-MHE ({name})"] = (score(np.array(poses), dict(zip(e.landmark_ids.tolist(), e.landmarks)),
                                           ticks, truth), dt)
     settings = settings_for_scenario(cfg)
-    ekf = JointEkfSlam(settings)
-    poses = []
-    t0 = time.perf_counter()
-    for t in ticks:
-        if t.k == 0:
-            ekf.start(t.bearings.ids, t.bearings.bearings)
-        else:
-            ekf.step(t.inertial.delta, t.bearings.ids, t.bearings.bearings)
-        poses.append(ekf.pose)
-    out["joint EKF-SLAM (full covariance)"] = (score(np.array(poses), ekf.landmarks(), ticks, truth),
-                                               time.perf_counter() - t0)
+    ekf, poses, times = run_joint_ekf(ticks, settings)
+    out["joint EKF-SLAM (full covariance)"] = (score(poses, ekf.landmarks(), ticks, truth), times.sum())
     t0 = time.perf_counter()
     Z, L = full_information_smoother(ticks, settings)
     out["full-information smoother (offline bound)"] = (score(Z, L, ticks, truth), time.perf_counter() - t0)
@@ -234,15 +240,7 @@ def scaling(counts, duration: float = 10.0, seed: int = 0):
                                  y.ids, y.bearings)
                     times.append(time.perf_counter() - t0)
             lat[workers] = np.median(times[1:]) * 1e3
-        ekf = JointEkfSlam(settings_for_scenario(cfg))
-        times = []
-        for t in ticks:
-            t0 = time.perf_counter()
-            if t.k == 0:
-                ekf.start(t.bearings.ids, t.bearings.bearings)
-            else:
-                ekf.step(t.inertial.delta, t.bearings.ids, t.bearings.bearings)
-            times.append(time.perf_counter() - t0)
+        ekf, _, times = run_joint_ekf(ticks, settings_for_scenario(cfg))
         rows.append((int(J), seen, len(ekf.index), lat[1], lat[2], np.median(times[1:]) * 1e3))
     return rows
 

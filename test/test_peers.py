@@ -2,7 +2,7 @@
 import numpy as np
 
 from bcmhe_ros.evaluation import settings_for_scenario
-from bcmhe_ros.peers import JointEkfSlam, full_information_smoother, score
+from bcmhe_ros.peers import full_information_smoother, run_joint_ekf, score
 from sim_ros import Simulator, load_scenario
 
 
@@ -12,15 +12,8 @@ def run(noise_scale):
     ticks = sim.run()
     truth = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
     settings = settings_for_scenario(cfg)
-    ekf = JointEkfSlam(settings)
-    poses = []
-    for t in ticks:
-        if t.k == 0:
-            ekf.start(t.bearings.ids, t.bearings.bearings)
-        else:
-            ekf.step(t.inertial.delta, t.bearings.ids, t.bearings.bearings)
-        poses.append(ekf.pose)
-    ekf_score = score(np.array(poses), ekf.landmarks(), ticks, truth)
+    ekf, poses, _ = run_joint_ekf(ticks, settings)
+    ekf_score = score(poses, ekf.landmarks(), ticks, truth)
     Z, L = full_information_smoother(ticks, settings)
     return ekf_score, score(Z, L, ticks, truth), ekf
 
