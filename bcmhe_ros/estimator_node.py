@@ -14,13 +14,11 @@ Run: ``ros2 run bcmhe_ros estimator_node --ros-args --params-file config/estimat
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
 import math
 import sys
 import time
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -36,12 +34,11 @@ from visualization_msgs.msg import MarkerArray
 
 from . import conversions as conv
 from . import qos
+from .estimate_messages import EstimateOutputs
 from .settings import EstimatorSettings, field_docs
 from .tick_assembler import TickAssembler
 
 NODE_NAME = 'bcmhe_estimator'
-LATENCY_WINDOW = 10000
-"""Ticks kept for the latency percentiles of /diagnostics."""
 
 # Node parameters besides the EstimatorSettings fields: name -> (default, description).
 NODE_PARAMETERS = {
@@ -92,10 +89,9 @@ class EstimatorNode(Node):
         self._warn_unknown_overrides()
 
         self.assembler = TickAssembler(self.settings, log=self._log_input_problem)
-        self.node_counters = {'estimates_published': 0, 'estimates_nonfinite': 0}
-        self._latency = collections.deque(maxlen=LATENCY_WINDOW)
-        self._path = collections.deque(maxlen=self.path_max_length or None)
-        self._markers_reset = True            # DELETEALL in the first array after start
+        # Output messages and their state (path, DELETEALL, counters), shared with run_bag.
+        self.outputs = EstimateOutputs(self.map_frame, self.path_max_length, self.ellipse_sigma)
+        self.node_counters = self.outputs.counters
         self._last_progress = time.monotonic()
         self._closed = False
 
@@ -212,35 +208,26 @@ class EstimatorNode(Node):
         if not estimates:
             return
         self._last_progress = time.monotonic()
-        last = None
-        for est in estimates:
-            self._latency.append(float(est.timing.get('total', math.nan)))
-            finite = all(np.all(np.isfinite(a)) for a in
-                         (est.pose, est.pose_covariance, est.landmarks,
-                          est.landmark_covariances))
-            if not finite:
-                self.node_counters['estimates_nonfinite'] += 1
-                self.get_logger().error(f'tick {est.k}: the estimate is not finite; not published',
-                                        once=True)
-                continue
-            self.pose_pub.publish(conv.estimate_to_pose_msg(est, self.map_frame))
-            self._path.append(conv.estimate_to_pose_stamped(est, self.map_frame))
-            self.node_counters['estimates_published'] += 1
-            last = est
+        poses, last = self.outputs.add(estimates, on_nonfinite=self._log_nonfinite)
+        for msg in poses:
+            self.pose_pub.publish(msg)
         if last is None:
             return
         self._visual_pending = last
         if not self._throttle_visualization:
             self._publish_visualization()
 
+    def _log_nonfinite(self, est):
+        self.get_logger().error(f'tick {est.k}: the estimate is not finite; not published',
+                                once=True)
+
     def _publish_visualization(self):
         last, self._visual_pending = self._visual_pending, None
         if last is None:
             return
-        self.path_pub.publish(conv.path_msg(self._path, last.stamp_ns, self.map_frame))
-        self.markers_pub.publish(conv.landmark_markers(last, self.ellipse_sigma, self.map_frame,
-                                                       delete_all=self._markers_reset))
-        self._markers_reset = False
+        path, markers = self.outputs.visualization(last)
+        self.path_pub.publish(path)
+        self.markers_pub.publish(markers)
 
     def _on_timer(self):
         waiting = self.assembler.pending()['bearings'] > 0
@@ -255,34 +242,12 @@ class EstimatorNode(Node):
 
     def diagnostics(self) -> tuple[str, str, dict]:
         """(level, message, key/values) of the estimator's status."""
-        a = self.assembler
-        lat = np.array([x for x in self._latency if math.isfinite(x)]) * 1e3
-        est = a.last_estimate
-        values = {
-            'ticks': a.counters['ticks'],
-            'tick_latency_last_ms': f'{lat[-1]:.3f}' if lat.size else 'nan',
-            'tick_latency_p50_ms': f'{np.percentile(lat, 50):.3f}' if lat.size else 'nan',
-            'tick_latency_max_ms': f'{lat.max():.3f}' if lat.size else 'nan',
-            'landmarks_seen': int(est.seen_ids.size) if est is not None else 0,
-            'landmarks_known': int(est.landmark_ids.size) if est is not None else 0,
-            'next_tick_stamp_ns': a.next_stamp_ns if a.next_stamp_ns is not None else 'none',
-        }
-        values.update({f'pending_{k}': v for k, v in a.pending().items()})
-        values.update(a.counters)
-        values.update(self.node_counters)
-        problems = dict(a.problems())
-        if self.node_counters['estimates_nonfinite']:
-            problems['estimates_nonfinite'] = self.node_counters['estimates_nonfinite']
-        if problems:
-            return 'WARN', 'input problems: ' + ', '.join(f'{k}={v}' for k, v in
-                                                         problems.items()), values
-        return 'OK', 'ok', values
+        return self.outputs.status(self.assembler)
 
     def publish_diagnostics(self):
-        level, message, values = self.diagnostics()
-        self.diagnostics_pub.publish(conv.diagnostics_msg(
-            self.get_clock().now().nanoseconds, f'{self.get_name()}: inputs and ticks', level,
-            message, values, hardware_id=self.get_fully_qualified_name()))
+        self.diagnostics_pub.publish(self.outputs.diagnostics(
+            self.assembler, self.get_clock().now().nanoseconds, self.get_name(),
+            hardware_id=self.get_fully_qualified_name()))
 
     def close(self):
         """Final diagnostics (if the context is still up) and the estimator's thread pool."""

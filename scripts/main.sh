@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Run the demo (extra arguments go to it):  bash scripts/main.sh [args...]
+# The main job (extra arguments go to it, see --help): bash scripts/main.sh [args...]
+# sim_node, estimator_node and record run as three processes over DDS on loopback; the run is
+# recorded to runs/<scenario>.mcap and scored against the ground truth.
 # DDS stays on loopback in a domain of its own per run; override by exporting
 # ROS_AUTOMATIC_DISCOVERY_RANGE / ROS_DOMAIN_ID before calling.
 set -euo pipefail
@@ -11,4 +13,4 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(($$ % 100 + 1))}"
 export MPLBACKEND="${MPLBACKEND:-Agg}"
 
-exec .venv/bin/python -m bcmhe_ros.demo "$@"
+exec .venv/bin/python -m bcmhe_ros.main_job "$@"
