@@ -67,22 +67,25 @@ def synthetic_landmark_tick(n_landmarks: int, window: int, seed: int = 0):
     return p0, p0.copy(), prior_info, Z.T.copy(), Y, A, np.eye(2) / 0.001
 
 
-def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: EstimatorSettings):
-    """Median wall time [s] of LandmarkStage.solve for one synthetic tick, and its result."""
+def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: EstimatorSettings,
+                        rounds: int = 7):
+    """Best over `rounds` of the mean wall time [s] of LandmarkStage.solve over `repeats` calls
+    for one synthetic tick (best-of: this shared VM's speed varies), and its result."""
     args = synthetic_landmark_tick(n_landmarks, settings.horizon + 1)
     stage = LandmarkStage(settings.landmark_iterations, settings.max_landmark_step,
                           settings.chunk_size, workers, settings.horizon + 1,
                           settings.compile_functions)
     try:
-        out = stage.solve(*args)           # builds the function (excluded from timing)
-        times = []
-        for _ in range(repeats):
+        out = stage.solve(*args)           # first call outside the timing
+        best = np.inf
+        for _ in range(rounds):
             t = time.perf_counter()
-            stage.solve(*args)
-            times.append(time.perf_counter() - t)
+            for _ in range(repeats):
+                stage.solve(*args)
+            best = min(best, (time.perf_counter() - t) / repeats)
     finally:
         stage.close()
-    return float(np.median(times)), out
+    return best, out
 
 
 def solver_choice(n_landmarks: int = 30, window: int = 11, iterations: int = 3):
@@ -159,7 +162,7 @@ def main(argv=None):
     print(f"\n## Landmark stage alone: {args.landmarks} landmarks seen in one tick, "
           f"window {args.horizon + 1}, {settings.landmark_iterations} Gauss-Newton iterations, "
           f"chunks of {settings.chunk_size}, compiled: {settings.compile_functions}\n")
-    print("| workers | median [ms] | per landmark [us] | speed-up |")
+    print("| workers | best-of-7 mean [ms] | per landmark [us] | speed-up |")
     print("|---|---|---|---|")
     base = None
     ref = None

@@ -73,9 +73,15 @@ def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.F
                        ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
 
 
-CHUNK_SIZES = (8, 16, 32, 64)
-"""Compiled batch sizes: a tick's landmarks are cut into chunks of the largest size, and the
-rest goes to the smallest size that holds it (padding with trivial problems)."""
+CHUNK_SIZES = (8, 16, 32, 64, 128, 256)
+"""Compiled batch sizes (a serial map compiles to a loop: the code size does not grow with
+them). Each worker's share of a tick's landmarks is cut into chunks of the largest size, the
+rest goes to the smallest size that holds it (padded with trivial problems)."""
+
+
+PARALLEL_MIN = 256
+"""Below this many landmarks in a tick one thread does them all: handing work to the pool
+costs more than it saves (measured: 33 landmarks, 1.4 ms per tick alone, 2.5 ms split)."""
 
 
 class LandmarkStage:
@@ -118,40 +124,50 @@ class LandmarkStage:
             Z = np.hstack([Z, np.repeat(Z[:, -1:], W - w, axis=1)])
             Y = np.concatenate([Y, np.zeros((L, W - w, 2))], axis=1)
             A = np.concatenate([A, np.zeros((L, W - w))], axis=1)
-        C = self.chunk
-        bounds = [(a, min(a + C, L)) for a in range(0, L, C)]
-        rest = L - bounds[-1][0]
-        Lp = bounds[-1][0] + min(n for n in self.sizes if n >= rest)
-        bounds[-1] = (bounds[-1][0], Lp)
+        # One contiguous share per worker (few, large tasks: the GIL is held only between
+        # calls), each cut into compiled chunks; the last chunk of a share is padded.
+        # chunk = (row in the padded arrays, padded size, first landmark, landmarks in it)
+        share = L if L < PARALLEL_MIN else -(-L // self.workers)
+        groups, Lp = [], 0
+        for first in range(0, L, share):
+            n, group = min(share, L - first), []
+            while n > 0:
+                size = self.chunk if n >= self.chunk else min(c for c in self.sizes if c >= n)
+                k = min(n, size)
+                group.append((Lp, size, first, k))
+                Lp, first, n = Lp + size, first + k, n - k
+            groups.append(group)
         # Landmark-major C-order arrays: their memory is the column-major layout of the mapped
-        # inputs, so a chunk is a row slice passed to the compiled code without a copy.
-        # Padding rows: a unit prior and no measurement, so the padded solve is trivial.
-        P0 = np.zeros((Lp, 2))
-        P0[:L] = p0
-        PM = np.zeros((Lp, 2))
-        PM[:L] = prior_mean
+        # inputs, so a chunk is a row slice handed to the compiled code without a copy. Each
+        # worker fills its own rows. Padding rows: a unit prior and no measurement (trivial).
+        P0 = np.empty((Lp, 2))
+        PM = np.empty((Lp, 2))
         PI = np.empty((Lp, 2, 2))
-        PI[:L] = np.swapaxes(prior_info, 1, 2)             # column-major 2x2 blocks
-        PI[L:] = np.eye(2)
-        YY = np.zeros((Lp, W, 2))
-        YY[:L] = Y
-        AA = np.zeros((Lp, W))
-        AA[:L] = A
+        YY = np.empty((Lp, W, 2))
+        AA = np.empty((Lp, W))
         Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)   # (W, 3): column-major 3xW
         Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
         out = np.empty((Lp, 2))
+        result = np.empty((L, 2))
 
-        def run(bound):
-            a, b = bound
-            self._mapped[b - a].call_into([P0[a:b], PM[a:b], PI[a:b], Zc, YY[a:b], AA[a:b], Rc],
-                                          [out[a:b]])
+        def run(group):
+            for row, size, first, k in group:
+                a, b, e = row, row + size, row + k
+                P0[a:e], PM[a:e] = p0[first:first + k], prior_mean[first:first + k]
+                PI[a:e] = np.swapaxes(prior_info[first:first + k], 1, 2)   # column-major blocks
+                YY[a:e], AA[a:e] = Y[first:first + k], A[first:first + k]
+                P0[e:b] = PM[e:b] = YY[e:b] = AA[e:b] = 0.0
+                PI[e:b] = np.eye(2)
+                self._mapped[size].call_into([P0[a:b], PM[a:b], PI[a:b], Zc, YY[a:b], AA[a:b], Rc],
+                                             [out[a:b]])
+                result[first:first + k] = out[a:e]
 
-        if self._pool is None or len(bounds) == 1:
-            for bound in bounds:
-                run(bound)
+        if self._pool is None or len(groups) == 1:
+            for group in groups:
+                run(group)
         else:
-            list(self._pool.map(run, bounds))
-        return out[:L].copy()
+            list(self._pool.map(run, groups))
+        return result
 
     def close(self):
         if self._pool is not None:

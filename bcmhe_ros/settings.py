@@ -80,8 +80,8 @@ class EstimatorSettings:
     # -- execution --------------------------------------------------------------------------
     workers: int = 1
     """Threads that solve landmark subproblems; results are identical for any count."""
-    chunk_size: int = 64
-    """Most landmarks per compiled call: 8, 16, 32 or 64 (a worker takes whole chunks)."""
+    chunk_size: int = 256
+    """Most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share)."""
     compile_functions: bool = True
     """Compile the CasADi functions to C with the system compiler (cached in
     ~/.cache/bcmhe_ros); false, or no compiler, runs CasADi's virtual machine (~5x slower)."""

@@ -39,7 +39,7 @@ bcmhe_estimator:
     landmark_init_sigma_across: 0.1    # std-dev across the first ray [m], before that ray is fused
     # -- execution --------------------------------------------------------------------------
     workers: 1                         # landmark-subproblem threads; results identical for any count
-    chunk_size: 64                     # most landmarks per compiled call: 8, 16, 32 or 64
+    chunk_size: 256                    # most landmarks per compiled call: 8, 16, ..., 256
     compile_functions: true            # compile CasADi functions to C (cached in ~/.cache/bcmhe_ros)
     # -- node -------------------------------------------------------------------------------
     map_frame: "map"                   # frame of the estimates (REP-105)

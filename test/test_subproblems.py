@@ -41,9 +41,10 @@ def test_landmark_subproblem_reaches_the_scipy_optimum():
 
 
 def test_landmark_stage_identical_for_any_worker_count_and_chunk_padding():
-    args = synthetic_landmark_tick(203, 11, seed=1)
+    # 603 > PARALLEL_MIN, so the pool really splits the work (and the padding differs)
+    args = synthetic_landmark_tick(603, 11, seed=1)
     outs = []
-    for workers, chunk in ((1, 64), (2, 64), (3, 8), (2, 24)):
+    for workers, chunk in ((1, 256), (2, 256), (3, 8), (2, 24), (2, 64)):
         stage = LandmarkStage(3, 1.0, chunk=chunk, workers=workers, window=11)
         outs.append(stage.solve(*args))
         stage.close()
@@ -51,7 +52,7 @@ def test_landmark_stage_identical_for_any_worker_count_and_chunk_padding():
         assert np.array_equal(outs[0], other)
     # a landmark's result does not depend on which other landmarks share its chunk
     stage = LandmarkStage(3, 1.0, chunk=8, workers=1, window=11)
-    sub = [a[5:17] if a.ndim and a.shape[0] == 203 else a for a in args]
+    sub = [a[5:17] if a.ndim and a.shape[0] == 603 else a for a in args]
     assert np.array_equal(stage.solve(*sub), outs[0][5:17])
 
 
