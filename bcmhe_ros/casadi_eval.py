@@ -82,11 +82,13 @@ def cache_dir() -> str:
         os.path.expanduser("~"), ".cache", "bcmhe_ros")
 
 
-def compile_shared_object(function: ca.Function):
-    """Path of `function` generated as C and compiled to a shared object, or None.
+def compile_shared_object(function):
+    """Path of a shared object holding `function` (or a list of functions, compiled together:
+    code they share, such as the solver inside maps of several sizes, is generated once), or
+    None when no C compiler works.
 
-    Cached under ``cache_dir()`` by a hash of the function, the CasADi version, the compiler
-    and the flags, so each function is compiled once per machine. None when no C compiler works.
+    Cached under ``cache_dir()`` by a hash of the functions, the CasADi version, the compiler
+    and the flags, so each is compiled once per machine.
     """
     import hashlib
     import os
@@ -97,9 +99,10 @@ def compile_shared_object(function: ca.Function):
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         return None
-    key = hashlib.sha256((function.serialize() + ca.__version__ + " ".join(CC_FLAGS) + cc)
-                         .encode()).hexdigest()[:20]
-    name = function.name()
+    functions = list(function) if isinstance(function, (list, tuple)) else [function]
+    key = hashlib.sha256(("".join(f.serialize() for f in functions) + ca.__version__
+                          + " ".join(CC_FLAGS) + cc).encode()).hexdigest()[:20]
+    name = functions[0].name()
     directory = cache_dir()
     so = os.path.join(directory, f"{name}_{key}.so")
     if not os.path.exists(so):
@@ -107,7 +110,8 @@ def compile_shared_object(function: ca.Function):
             os.makedirs(directory, exist_ok=True)
             with tempfile.TemporaryDirectory(dir=directory) as tmp:
                 cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-                cg.add(function)
+                for f in functions:
+                    cg.add(f)
                 cg.generate(tmp + os.sep)
                 out = os.path.join(tmp, f"{name}.so")
                 subprocess.run([cc, *CC_FLAGS, os.path.join(tmp, f"{name}.c"), "-o", out, "-lm"],
@@ -137,13 +141,19 @@ class NativeFunction:
     and outputs as ``BufferedFunction``; falls back to it when nothing can be compiled.
     """
 
-    def __new__(cls, function: ca.Function, enabled: bool = True):
-        so = compile_shared_object(function) if enabled else None
+    def __new__(cls, function: ca.Function, enabled: bool = True, shared_object=None):
+        so = shared_object or (compile_shared_object(function) if enabled else None)
         if so is None:
             return BufferedFunction(function)
         self = super().__new__(cls)
         self._init(function, so)
         return self
+
+    @classmethod
+    def many(cls, functions, enabled: bool = True):
+        """One callable per function, all compiled into one shared object."""
+        so = compile_shared_object(functions) if enabled else None
+        return [cls(f, enabled, so) for f in functions]
 
     def _init(self, function, so):
         import ctypes

@@ -101,9 +101,8 @@ class LandmarkStage:
         single = build_landmark_solver(self.window, self.iterations, self.max_step)
         # Z (input 3) and Rinv (input 6) are shared by the whole chunk. Each chunk size is one
         # compiled function, called through ctypes so worker threads run in parallel.
-        self._mapped = {n: NativeFunction(single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []),
-                                          compile_functions)
-                        for n in self.sizes}
+        maps = [single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []) for n in self.sizes]
+        self._mapped = dict(zip(self.sizes, NativeFunction.many(maps, compile_functions)))
         self._pool = ThreadPoolExecutor(max_workers=self.workers,
                                         thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
 

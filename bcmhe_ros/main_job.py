@@ -73,7 +73,7 @@ margin for the sim's side of those matches (the sim waits for matches on its mea
 topics only, so without the gate the first ground-truth poses could go unrecorded)."""
 REPLAY_TOPICS = ('/wheel_speeds', '/inertial_delta', '/bearings', '/clock',
                  '/ground_truth/pose', '/ground_truth/landmarks')
-RECORDER_IDLE_S = 5.0
+RECORDER_IDLE_S = 30.0
 """Recorder safety net (it stops by itself if this job dies); must exceed the 3 s Fast DDS
 heartbeat (see replay/record)."""
 STARTUP_TIMEOUT_S = 60.0

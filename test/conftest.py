@@ -10,3 +10,14 @@ import os
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(os.getpid() % 100 + 1))
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+
+def pytest_sessionstart(session):
+    """Compile the estimator's CasADi functions for the default settings and both profiles
+    once, before any test starts a node in a subprocess that would otherwise compile them
+    during its start-up (they are cached in ~/.cache/bcmhe_ros or $BCMHE_CACHE_DIR)."""
+    from bcmhe_ros.algorithm import BcdMhe
+    from bcmhe_ros.settings import PROFILES, profile
+
+    for name in PROFILES:
+        BcdMhe(profile(name)).close()
