@@ -19,22 +19,20 @@ import math
 import sys
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from . import conversions as conv
 from . import qos
 from .estimate_messages import EstimateOutputs
+from .node_main import run_node
 from .settings import EstimatorSettings, field_docs
 from .tick_assembler import TickAssembler
 
@@ -285,27 +283,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv if argv is None else argv)
-    _parser().parse_args(remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
-    try:
-        node = EstimatorNode()
-    except StartupError as e:
-        rclpy.logging.get_logger(NODE_NAME).fatal(str(e))
-        rclpy.try_shutdown()
-        return 1
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(argv, _parser(), EstimatorNode, StartupError, NODE_NAME)
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -25,14 +25,13 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState, PointCloud2
 
 from bcmhe_ros import conversions as conv
 from bcmhe_ros import qos
+from bcmhe_ros.node_main import run_node
 from sim_ros.scenario import load_scenario
 from sim_ros.simulator import Simulator
 
@@ -217,27 +216,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv if argv is None else argv)
-    _parser().parse_args(remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
-    try:
-        node = SimNode()
-    except StartupError as e:
-        rclpy.logging.get_logger(NODE_NAME).fatal(str(e))
-        rclpy.try_shutdown()
-        return 1
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        node.run(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(argv, _parser(), SimNode, StartupError, NODE_NAME,
+                    spin=lambda node, executor: node.run(executor))
 
 if __name__ == '__main__':
     sys.exit(main())
