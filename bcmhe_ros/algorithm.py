@@ -73,6 +73,7 @@ class BcdMhe:
         self._born = np.zeros(0, dtype=np.int64)
         self._n = 0
         self._smoothed: dict = {}   # tick -> zeta* from the last state subproblem
+        self._last: Optional[TickEstimate] = None
         self.k = -1
 
     # -- public -------------------------------------------------------------------------------
@@ -116,7 +117,8 @@ class BcdMhe:
         return self._tick(k, int(stamp_ns), z_plus, P_plus, u, None, None, ids, bearings,
                           moving=k >= self.settings.horizon, t_start=t0)
 
-    def estimate(self) -> TickEstimate:
+    def estimate(self) -> Optional[TickEstimate]:
+        """The estimate of the last tick (None before ``start``)."""
         return self._last
 
     def close(self):

@@ -165,3 +165,17 @@ def test_settings_errors_name_the_field():
         EstimatorSettings.from_mapping({"horizn": 3})
     with pytest.raises(ValueError, match="profile"):
         profile("fast")
+
+
+def test_smoothed_window_variant_changes_the_landmark_inputs_and_stays_accurate():
+    cfg, ticks, truth = simulate("circle", seed=1, duration=30.0)
+    runs = {mode: run_ticks(ticks, truth, settings_for_scenario(cfg, window_states=mode))
+            for mode in ("filtered", "smoothed")}
+    assert not np.array_equal(runs["filtered"].estimated_poses, runs["smoothed"].estimated_poses)
+    for r in runs.values():
+        s = r.summary()
+        assert s["final_position_error_m"] < 0.3 and s["final_landmark_error_m"] < 0.3, s
+
+
+def test_estimate_is_none_before_start():
+    assert BcdMhe(EstimatorSettings()).estimate() is None
