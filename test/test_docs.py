@@ -32,3 +32,15 @@ def test_readme_has_the_two_commands_and_ci_calls_the_test_one():
     assert "bash scripts/main.sh" in README and "bash scripts/test.sh" in README
     ci = (ROOT / ".ci" / "run").read_text()
     assert "scripts/test.sh" in ci
+
+
+def test_readme_parameter_defaults_match_the_code():
+    wrong = []
+    for f in dataclasses.fields(EstimatorSettings):
+        v = list(f.default) if isinstance(f.default, tuple) else f.default
+        if f"| `{f.name}` | `{v}` |" not in README:
+            wrong.append((f.name, v))
+    for name, (default, _) in {**NODE_PARAMETERS, **SIM_PARAMETERS}.items():
+        if f"| `{name}` | `{default}` |" not in README:
+            wrong.append((name, default))
+    assert not wrong, wrong
