@@ -23,6 +23,22 @@ def _require_dense(function: ca.Function) -> None:
                 raise ValueError(f"{function.name()}: {kind} {i} must be dense")
 
 
+def _load_inputs(name: str, buffers, args) -> None:
+    """Copy each argument's column-major values into its input buffer, checking sizes."""
+    if len(args) != len(buffers):
+        raise TypeError(f"{name} takes {len(buffers)} inputs, got {len(args)}")
+    for dst, a in zip(buffers, args):
+        a = np.asarray(a, dtype=float)
+        if a.size != dst.size:
+            raise ValueError(f"{name}: input of {a.size} values, expected {dst.size}")
+        dst[:] = a.ravel(order="F")
+
+
+def _shaped_copies(buffers, shapes):
+    """The output buffers as arrays of the outputs' shapes (copies: buffers are reused)."""
+    return [o.reshape(shape, order="F").copy() for o, shape in zip(buffers, shapes)]
+
+
 class BufferedFunction:
     """A CasADi Function evaluated on numpy arrays through per-thread FunctionBuffers."""
 
@@ -49,17 +65,11 @@ class BufferedFunction:
     def __call__(self, *args):
         """Evaluate; returns a list of numpy arrays shaped like the outputs."""
         buf, evaluate, ins, outs = self._slot()
-        if len(args) != len(ins):
-            raise TypeError(f"{self.function.name()} takes {len(ins)} inputs, got {len(args)}")
-        for dst, a in zip(ins, args):
-            a = np.asarray(a, dtype=float)
-            if a.size != dst.size:
-                raise ValueError(f"{self.function.name()}: input of {a.size} values, expected {dst.size}")
-            dst[:] = a.ravel(order="F")
+        _load_inputs(self.function.name(), ins, args)
         evaluate()
         if buf.ret() != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {buf.ret()})")
-        return [o.reshape(shape, order="F").copy() for o, shape in zip(outs, self._shapes_out)]
+        return _shaped_copies(outs, self._shapes_out)
 
     def call_into(self, inputs, outputs):
         """Evaluate on arrays whose memory already holds the column-major nonzeros."""
@@ -221,14 +231,8 @@ class NativeFunction:
 
     def __call__(self, *args):
         ins, outs, arg, res, iw, w = self._slot()
-        if len(args) != len(ins):
-            raise TypeError(f"{self.function.name()} takes {len(ins)} inputs, got {len(args)}")
-        for dst, a in zip(ins, args):
-            a = np.asarray(a, dtype=float)
-            if a.size != dst.size:
-                raise ValueError(f"{self.function.name()}: input of {a.size} values, expected {dst.size}")
-            dst[:] = a.ravel(order="F")
+        _load_inputs(self.function.name(), ins, args)
         code = self._eval(arg, res, iw, w, 0)
         if code != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
-        return [o.reshape(shape, order="F").copy() for o, shape in zip(outs, self._shapes_out)]
+        return _shaped_copies(outs, self._shapes_out)

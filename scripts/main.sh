@@ -9,8 +9,6 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/venv.sh
 
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(($$ % 100 + 1))}"
-export MPLBACKEND="${MPLBACKEND:-Agg}"
+source scripts/env.sh
 
 exec .venv/bin/python -m bcmhe_ros.main_job "$@"
