@@ -9,13 +9,14 @@ package_name = 'bcmhe_ros'
 # The executables of `ros2 run bcmhe_ros <exe>`, installed to lib/bcmhe_ros/ (setup.cfg).
 # A plain literal list: test/test_packaging.py reads it with `ast`, without running setup().
 CONSOLE_SCRIPTS = [
-    'demo = bcmhe_ros.demo:main',
     'sim_node = sim_ros.sim_node:main',
-    'estimator_node = bcmhe_ros.estimator_node:main',
-    'record = bcmhe_ros.record:main',
-    'replay = bcmhe_ros.replay:main',
-    'run_bag = bcmhe_ros.run_bag:main',
-    'benchmark = bcmhe_ros.benchmark:main',
+    'estimator_node = bcmhe_ros.ros.estimator_node:main',
+    'record = bcmhe_ros.bag.record:main',
+    'replay = bcmhe_ros.bag.replay:main',
+    'run_bag = bcmhe_ros.bag.run_bag:main',
+    'main_job = bcmhe_ros.eval.main_job:main',
+    'demo = bcmhe_ros.eval.demo:main',
+    'benchmark = bcmhe_ros.eval.benchmark:main',
 ]
 
 # README.md is installed only once it exists, so the build does not break before it is written.

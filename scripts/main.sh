@@ -11,4 +11,4 @@ bash scripts/venv.sh
 
 source scripts/env.sh
 
-exec .venv/bin/python -m bcmhe_ros.main_job "$@"
+exec .venv/bin/python -m bcmhe_ros.eval.main_job "$@"

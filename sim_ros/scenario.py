@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from bcmhe_ros.models import RobotParams
+from bcmhe_ros.core.robot import RobotParams
 
 TRAJECTORY_KINDS = ("circle", "straight", "snake")
 LANDMARK_LAYOUTS = ("double_ring", "corridor")

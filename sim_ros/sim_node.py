@@ -21,21 +21,19 @@ import sys
 import time
 
 import rclpy
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState, PointCloud2
 
-from bcmhe_ros import conversions as conv
-from bcmhe_ros import qos
-from bcmhe_ros.node_main import run_node
+from bcmhe_ros.ros import conversions as conv
+from bcmhe_ros.ros import topics
+from bcmhe_ros.ros.node_main import run_node
 from sim_ros.scenario import load_scenario
 from sim_ros.simulator import Simulator
 
-NODE_NAME = 'bcmhe_sim'
+NODE_NAME = topics.SIM_NODE
 ACK_TIMEOUT_S = 30.0
 """How long the node waits at the end for subscribers to acknowledge the last messages."""
 WAIT_LOG_PERIOD_S = 5.0
@@ -89,19 +87,16 @@ class SimNode(Node):
         except (ValueError, FileNotFoundError) as e:
             raise StartupError(f'parameter scenario={p["scenario"]!r}: {e}') from None
 
-        self.wheel_pub = self.create_publisher(JointState, 'wheel_speeds', qos.MEASUREMENTS)
-        self.inertial_pub = self.create_publisher(PoseWithCovarianceStamped, 'inertial_delta',
-                                                  qos.MEASUREMENTS)
-        self.bearings_pub = self.create_publisher(PointCloud2, 'bearings', qos.MEASUREMENTS)
-        self.measurement_pubs = (self.wheel_pub, self.inertial_pub, self.bearings_pub)
-        self.clock_pub = self.create_publisher(Clock, '/clock', qos.CLOCK) \
-            if p['publish_clock'] else None
+        def publisher(t: topics.Topic):
+            return self.create_publisher(t.msg_class, t.relative, t.qos)
+
+        self.measurement_pubs = tuple(publisher(t) for t in topics.MEASUREMENTS)
+        self.wheel_pub, self.inertial_pub, self.bearings_pub = self.measurement_pubs
+        self.clock_pub = publisher(topics.CLOCK) if p['publish_clock'] else None
         self.truth_pub = self.truth_map_pub = None
         if p['publish_ground_truth']:
-            self.truth_pub = self.create_publisher(PoseStamped, 'ground_truth/pose',
-                                                   qos.GROUND_TRUTH_POSE)
-            self.truth_map_pub = self.create_publisher(PointCloud2, 'ground_truth/landmarks',
-                                                       qos.GROUND_TRUTH_MAP)
+            self.truth_pub = publisher(topics.GROUND_TRUTH_POSE)
+            self.truth_map_pub = publisher(topics.GROUND_TRUTH_LANDMARKS)
         self.published = {'wheel_speeds': 0, 'inertial_delta': 0, 'bearings': 0,
                           'ground_truth_pose': 0, 'clock': 0}
         self._last_clock_ns = None

@@ -2,7 +2,7 @@
 
 The true pose is integrated with RK4 from the continuous reference omega_ref(t) (not the held
 samples) at ``fine_substeps`` per odometry step, from z0 = (0, 0, 0) at t_0, using the shared
-continuous model ``bcmhe_ros.models.diff_drive_numpy`` (``eq:diff_drive``). Measurements:
+continuous model ``bcmhe_ros.core.robot.diff_drive_numpy`` (``eq:diff_drive``). Measurements:
 
 * wheel speeds omega_{k,i} = omega_ref(t_{k,i}) + N(0, Q_odo)          (``eq:odo_meas``)
 * inertial increments u_k = z(t_{k+1}) - z(t_k) + N(0, Q_in), map frame (``eq:inertial_meas_1``)
@@ -20,8 +20,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from bcmhe_ros.measurements import BearingFrame, InertialDelta, PoseTruth, WheelSpeeds
-from bcmhe_ros.models import RobotParams, diff_drive_numpy
+from bcmhe_ros.core.measurements import BearingFrame, InertialDelta, PoseTruth, WheelSpeeds
+from bcmhe_ros.core.robot import RobotParams, diff_drive_numpy
 from sim_ros.landmarks import layout_landmarks
 from sim_ros.scenario import ScenarioConfig
 from sim_ros.trajectories import make_trajectory

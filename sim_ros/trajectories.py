@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bcmhe_ros.models import RobotParams
+from bcmhe_ros.core.robot import RobotParams
 from sim_ros.scenario import TrajectoryConfig
 
 

@@ -1,0 +1,223 @@
+"""``run_bag``: run the estimator over the measurements of an MCAP bag, offline, without DDS.
+
+    python -m bcmhe_ros.bag.run_bag INPUT.mcap [-o OUTPUT.mcap] [--params-file config/estimator.yaml]
+            [--profile paper|consistent] [-p name:=value ...]
+
+Reads ``/wheel_speeds``, ``/inertial_delta`` and ``/bearings`` (``mcap_io.read_messages``, in
+log-time order; a truncated bag is read up to its last complete chunk), feeds them through
+``ros.measurement_input`` exactly as ``estimator_node`` does (conversion, ``TickAssembler``), at the end of
+the data, ``flush()``es it (the live node does that after ``stall_timeout``). Every estimate's
+messages come from ``ros.estimate_messages.EstimateOutputs``, the code the live node publishes
+with, so for the same input the messages are byte-identical to the node's: ``/bcmhe/pose``
+per tick; ``/bcmhe/path`` and ``/bcmhe/landmarks`` after every input that produced ticks
+(the node with ``visualization_period`` 0.0; the throttled mode depends on wall time and is
+not reproduced). At the end one ``/diagnostics`` status (``bcmhe_estimator: inputs and
+ticks``, hardware_id ``run_bag``) with the counters.
+
+OUTPUT (default: INPUT with ``.estimates.mcap``) holds those four topics with the types and
+offered QoS of the live node (``ros.topics.ESTIMATOR_OUTPUTS``) and a copy of
+``/ground_truth/pose`` and ``/ground_truth/landmarks`` when the input has them, so it can be
+scored on its own (``bag.evaluate``). Times: **log_time = publish_time = the header stamp
+(simulation time)** for every message of OUTPUT, estimates and truth alike: an offline run has
+no meaningful wall time, and sim time makes OUTPUT comparable with any recording by stamp.
+
+Deterministic: the same INPUT and settings give the same OUTPUT, message for message (no wall
+time anywhere: chunks close by size only, and the tick latencies in ``/diagnostics`` are
+written as ``nan`` unless ``--with-latency``; they are printed either way). Not always byte for
+byte: rclpy's CDR serializer leaves alignment padding uninitialised (e.g. in ``nav_msgs/Path``
+after each pose's ``frame_id``), so only those padding bytes may differ between runs.
+
+Settings: the EstimatorSettings fields of ``bcmhe_estimator: ros__parameters`` in
+``--params-file`` (default: none, i.e. the EstimatorSettings defaults), then the changes of
+``--profile``, then ``-p`` overrides. Values are typed as ROS types them (YAML; ``1`` is an
+integer, ``1.0`` a float, ``[0.001, 0.001]`` a float list) and must have the parameter's type,
+as for the node, and are checked by the node's own schema (``ros.parameters``). The node
+parameters ``map_frame``, ``base_frame``, ``path_max_length`` and ``ellipse_sigma`` shape the
+messages and are applied; the other node parameters concern live timing and are checked, then
+ignored; unknown names are reported and ignored. A bad value exits with status 2 and a message
+naming the parameter.
+
+Exit status: 0 = done; 1 = unreadable input or no estimate; 2 = bad arguments or parameters.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..core.settings import PROFILES, EstimatorSettings
+from ..core.tick_assembler import TickAssembler
+from ..ros import conversions as conv
+from ..ros import topics
+from ..ros.estimate_messages import EstimateOutputs
+from ..ros.measurement_input import MeasurementInput
+from ..ros.parameters import ParameterError, build_settings
+from .evaluate import evaluate_bag, format_summary
+from .mcap_io import McapWriter, read_messages, topics_and_types
+
+HARDWARE_ID = 'run_bag'
+
+
+# --- the run ------------------------------------------------------------------------------
+def default_output(path: str) -> str:
+    base = path[:-len('.mcap')] if path.endswith('.mcap') else path
+    return base + '.estimates.mcap'
+
+
+def _settings_json(settings: EstimatorSettings) -> str:
+    return json.dumps({k: list(v) if isinstance(v, tuple) else v
+                       for k, v in dataclasses.asdict(settings).items()}, sort_keys=True)
+
+
+def run(input_path: str, output_path: str, settings: EstimatorSettings, node: dict,
+        with_latency: bool = False, log=None) -> dict:
+    """Process ``input_path`` into ``output_path``; returns counts and counters."""
+    log = log or (lambda line: print(f'run_bag: {line}', file=sys.stderr))
+    available = topics_and_types(input_path)
+    for t in topics.MEASUREMENTS:
+        if t.name in available and available[t.name] != t.type:
+            raise ValueError(f'{input_path}: {t.name} has type {available[t.name]}, expected '
+                             f'{t.type}')
+    truth = [t for t in topics.GROUND_TRUTH if available.get(t.name) == t.type]
+    outputs = EstimateOutputs(node['map_frame'], node['path_max_length'],
+                              node['ellipse_sigma'], record_latency=with_latency)
+    pose_topic, path_topic, landmarks_topic, diagnostics_topic = \
+        topics.names(topics.ESTIMATOR_OUTPUTS)
+    received = {t: 0 for t in topics.names(topics.MEASUREMENTS)}
+    latencies = []
+    last_stamp = None
+
+    with TickAssembler(settings, log=log) as assembler, \
+            McapWriter(output_path, flush_interval_s=None) as writer:
+        feed = MeasurementInput(assembler, node['base_frame'], node['map_frame'])
+        writer.add_metadata('bcmhe_ros', {'producer': 'bcmhe_ros.bag.run_bag',
+                                          'input': os.path.basename(input_path),
+                                          'settings': _settings_json(settings)})
+        for t in (*topics.ESTIMATOR_OUTPUTS, *truth):
+            writer.add_topic(t.name, t.type, t.qos)
+
+        def emit(estimates):
+            nonlocal last_stamp
+            latencies.extend(float(e.timing.get('total', math.nan)) for e in estimates)
+            poses, last = outputs.add(estimates, on_nonfinite=lambda e: log(
+                f'tick {e.k}: the estimate is not finite; not written'))
+            for msg in poses:
+                stamp = conv.time_to_ns(msg.header.stamp)
+                writer.write(pose_topic, msg, stamp, stamp)
+            if last is not None:
+                path, markers = outputs.visualization(last)
+                writer.write(path_topic, path, last.stamp_ns, last.stamp_ns)
+                writer.write(landmarks_topic, markers, last.stamp_ns, last.stamp_ns)
+            if estimates:
+                last_stamp = estimates[-1].stamp_ns
+
+        for topic, _type, msg, _log, _pub in read_messages(
+                input_path, [*received, *topics.names(truth)]):
+            if topic not in received:              # ground truth: copied, stamped by header
+                stamp = conv.time_to_ns(msg.header.stamp)
+                writer.write(topic, msg, stamp, stamp)
+                continue
+            received[topic] += 1
+            emit(feed.add_topic(topic, msg))
+        emit(assembler.flush())
+        if last_stamp is not None:
+            writer.write(diagnostics_topic, outputs.diagnostics(
+                assembler, last_stamp, topics.ESTIMATOR_NODE, hardware_id=HARDWARE_ID),
+                last_stamp, last_stamp)
+        level, message, values = outputs.status(assembler)
+        problems = dict(assembler.problems())
+        if outputs.counters['estimates_nonfinite']:
+            problems['estimates_nonfinite'] = outputs.counters['estimates_nonfinite']
+        counts = dict(writer.message_counts)
+    lat = np.array([x for x in latencies if math.isfinite(x)]) * 1e3
+    return {'received': received, 'counters': values, 'problems': problems,
+            'level': level, 'message': message,
+            'written': counts, 'has_ground_truth': topics.GROUND_TRUTH_POSE in truth,
+            'latency_p50_ms': float(np.percentile(lat, 50)) if lat.size else math.nan,
+            'latency_max_ms': float(lat.max()) if lat.size else math.nan}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='run_bag', formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='Run the BCD-MHE estimator offline over the measurements of an MCAP bag '
+                    'and write its outputs (/bcmhe/pose, /bcmhe/path, /bcmhe/landmarks, '
+                    '/diagnostics, plus the ground truth) to another MCAP, with log_time = '
+                    'publish_time = the tick stamp (simulation time). No DDS.',
+        epilog='example:\n  run_bag runs/circle.mcap --params-file config/estimator.yaml '
+               '-p horizon:=5\n\nexit status: 0 done, 1 unreadable input or no estimate, '
+               '2 bad arguments or parameters')
+    parser.add_argument('input', metavar='INPUT.mcap')
+    parser.add_argument('-o', '--output', default=None, metavar='OUTPUT.mcap',
+                        help='default: INPUT with .estimates.mcap')
+    parser.add_argument('--params-file', default=None, metavar='YAML',
+                        help='ROS 2 params file with a bcmhe_estimator: ros__parameters '
+                             'section (e.g. config/estimator.yaml)')
+    parser.add_argument('--profile', choices=sorted(PROFILES), default=None,
+                        help='apply this settings profile on top of the params file')
+    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                        help='override one parameter, typed as ROS types it (repeatable)')
+    parser.add_argument('--with-latency', action='store_true',
+                        help='write the measured tick latencies into /diagnostics (they vary '
+                             'from run to run; without this flag every run writes the same '
+                             'messages)')
+    return parser
+
+
+def _print_report(result: dict, output: str):
+    counters = result['counters']
+    print('input: ' + ', '.join(f'{t}={n}' for t, n in result['received'].items()))
+    print(f'ticks: {counters["ticks"]} (forced by the final flush or gaps: '
+          f'{counters["forced_ticks"]}), estimates written: '
+          f'{counters["estimates_published"]}, not finite: {counters["estimates_nonfinite"]}')
+    print('input counters: ' + ', '.join(f'{k}={counters[k]}' for k in
+                                         ('wheel_speeds_received', 'inertial_received',
+                                          'bearings_received')))
+    problems = result['problems']
+    print('input problems (rejected, dropped, replaced): '
+          + (', '.join(f'{k}={v}' for k, v in problems.items()) or 'none'))
+    print(f'status: {result["level"]}: {result["message"]}')
+    print(f'offline tick latency [ms]: p50 {result["latency_p50_ms"]:.2f}, '
+          f'max {result["latency_max_ms"]:.2f} (wall time of this run)')
+    print(f'wrote {sum(result["written"].values())} messages to {output}: '
+          + ', '.join(f'{t}={n}' for t, n in result['written'].items()))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    output = args.output or default_output(args.input)
+    try:
+        settings, node, unknown = build_settings(args.params_file, args.profile, args.param)
+    except ParameterError as e:
+        print(f'run_bag: {e}', file=sys.stderr)
+        return 2
+    if unknown:
+        print(f'run_bag: ignoring unknown parameter(s): {", ".join(unknown)}', file=sys.stderr)
+    if not os.path.isfile(args.input):
+        print(f'run_bag: {args.input}: no such file', file=sys.stderr)
+        return 1
+    if os.path.abspath(output) == os.path.abspath(args.input):
+        print('run_bag: the output would overwrite the input; pass another -o', file=sys.stderr)
+        return 2
+    try:
+        result = run(args.input, output, settings, node, with_latency=args.with_latency)
+    except (ValueError, LookupError, OSError) as e:
+        print(f'run_bag: {e}', file=sys.stderr)
+        return 1
+    _print_report(result, output)
+    if result['has_ground_truth']:
+        print(format_summary(evaluate_bag(output)))
+    if not result['written'].get(topics.ESTIMATE_POSE.name):
+        print(f'run_bag: no estimate: {args.input} has no complete tick', file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

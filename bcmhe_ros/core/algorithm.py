@@ -1,0 +1,308 @@
+"""Algorithm 1 of the paper: block-coordinate descent in MHE for SLAM.
+
+``BcdMhe.start`` is tick 0 (lines 1-3: the known pose z_0, bearings y_0); ``BcdMhe.step`` one
+visual tick k >= 1 from the m wheel-speed samples of [t_{k-1}, t_k), the inertial increment
+u_{k-1} and the bearings y_k, as four named steps:
+
+1. ``_admit_new_landmarks``: a landmark seen for the first time is initialised on its first
+   ray from z^+_k (the paper's "chosen" l_hat_0, Pi_0; ``core.landmark_init``);
+2. ``_block_coordinate_sweeps``: the landmark subproblems (P_k,l,j) of every landmark seen at
+   k over the window states (z_hat_{k-N}, ..., z_hat_{k-1}, z^+_k) (lines 9-14 and 17-22),
+   then, in the moving phase k >= N, the state subproblem (P_k,z) at l_hat_k, z_hat_k =
+   zeta*_k (lines 23-24). In the initialisation phase k < N, z_hat_k = z^+_k (line 8);
+3. ``_update_arrival_cost``: "Compute Pi_k" (line 6), the block-diagonal EKF of
+   ``core.arrival_cost``. Pi_k is used only as the arrival cost N ticks later, so it is
+   computed at the end of the tick, when the updated l_hat_k that its state correction asks
+   for exists;
+4. ``_push_window``: the tick's record joins the window (``core.window``).
+
+Landmarks not seen at k are not updated at k (the paper's remark). The estimator sees
+measurements only. This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .arrival_cost import ArrivalCost
+from .landmark_init import initialise_from_bearings
+from .landmark_map import LandmarkMap
+from .landmark_subproblem import LandmarkStage
+from .models import Models
+from .settings import EstimatorSettings
+from .state_subproblem import StateStage
+from .window import TickRecord, Window
+
+
+@dataclass(frozen=True)
+class TickEstimate:
+    """What the estimator knows after visual tick k."""
+
+    k: int
+    stamp_ns: int
+    pose: np.ndarray                 # (3,) z_hat_k [m, m, rad], map frame, theta unwrapped
+    pose_covariance: np.ndarray      # (3,3) Pi_zz,k
+    landmark_ids: np.ndarray         # (n,) ids of every known landmark, in first-seen order
+    landmarks: np.ndarray            # (n,2) l_hat_k [m]
+    landmark_covariances: np.ndarray  # (n,2,2) Pi_jj,k
+    seen_ids: np.ndarray             # (M,) ids seen at k
+    new_ids: np.ndarray              # ids first seen at k
+    timing: dict = field(default_factory=dict)  # seconds per stage of this tick
+
+
+@dataclass
+class _Frame:
+    """The bearings y_k of one tick, as map rows."""
+
+    ids: np.ndarray        # (M,) landmark ids
+    bearings: np.ndarray   # (M, 2)
+    rows: np.ndarray       # (M,) rows in the LandmarkMap
+    new: list              # positions (in ids) of the landmarks first seen now
+
+
+class BcdMhe:
+    """The distributed block-coordinate MHE (Algorithm 1) over known-association bearings."""
+
+    def __init__(self, settings: Optional[EstimatorSettings] = None):
+        self.settings = s = settings or EstimatorSettings()
+        self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
+        self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo)
+        self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
+                                            s.chunk_size, s.workers, s.horizon + 1,
+                                            s.compile_functions)
+        self.state_stage = StateStage(s.state_iterations, s.Q_in, s.R_vis, self.models,
+                                      s.state_bearing_weight, s.compile_functions)
+        self._Rinv = np.linalg.inv(s.R_vis)
+        self.window = Window(s.horizon)
+        self.map = LandmarkMap()
+        self._smoothed: dict = {}   # tick -> zeta* from the last state subproblem
+        self._last: Optional[TickEstimate] = None
+        self.k = -1
+
+    # -- public -------------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self.k >= 0
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.map)
+
+    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+        """Tick 0: z_hat_0 = z_0 (known), y_0 initialises and refines the first landmarks."""
+        if self.started:
+            raise RuntimeError("BcdMhe.start called twice")
+        s = self.settings
+        t0 = time.perf_counter()
+        ids, Y = self._checked_frame(ids, bearings)
+        z0 = np.asarray(s.initial_pose, float)
+        P0 = np.diag(s.initial_pose_variance)
+        timing = {}
+        frame, l_before = self._admit_new_landmarks(0, z0, ids, Y)
+        timing["bookkeeping"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        if frame.rows.size:      # (P_0,l,j) over the one-state window (z_0)
+            self._solve_landmarks(frame, [], z0[None])
+        timing["landmarks"] = time.perf_counter() - t1
+        timing["state"] = 0.0
+        t3 = time.perf_counter()
+        self._update_arrival_cost(frame, z0, P0, l_before, fixed_pose_covariance=P0)
+        timing["arrival_cost"] = time.perf_counter() - t3
+        return self._push_window(0, int(stamp_ns), frame, z0, P0, None, timing, t0)
+
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+        """Visual tick k = previous + 1.
+
+        wheel_speeds: (m, 2) [right, left] rad/s sampled at t_{k-1,i}, i = 0..m-1;
+        inertial: (3,) u_{k-1}; ids (M,), bearings (M, 2): y_k in the body frame.
+        """
+        if not self.started:
+            raise RuntimeError("BcdMhe.step before BcdMhe.start")
+        W = np.asarray(wheel_speeds, float)
+        if W.shape != (self.settings.m, 2):
+            raise ValueError(f"wheel_speeds must be ({self.settings.m}, 2), got {W.shape}")
+        u = np.asarray(inertial, float).reshape(-1)
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"inertial increment must be 3 finite numbers, got {inertial!r}")
+        if not np.all(np.isfinite(W)):
+            raise ValueError("wheel_speeds contain non-finite values")
+        prev = self.window[-1]
+        t0 = time.perf_counter()
+        z_plus, P_plus = self.arrival.predict(prev.z_hat, prev.P_zz, W)
+        k = self.k + 1
+        ids, Y = self._checked_frame(ids, bearings)
+        timing = {}
+        frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
+        timing["bookkeeping"] = time.perf_counter() - t0
+        z_hat = self._block_coordinate_sweeps(k, frame, z_plus, u, timing)
+        t3 = time.perf_counter()
+        P_zz = self._update_arrival_cost(frame, z_plus, P_plus, l_before)
+        timing["arrival_cost"] = time.perf_counter() - t3
+        return self._push_window(k, int(stamp_ns), frame, z_hat, P_zz, u, timing, t0)
+
+    def odometry_increment(self, wheel_speeds) -> np.ndarray:
+        """f_dis(z_hat_{k-1}, omega_{k-1,0:m-1}) - z_hat_{k-1}: the increment the wheels
+        predict over the next period, from the latest estimate (a stand-in for a lost u_{k-1})."""
+        z = self.window[-1].z_hat
+        return self.models.f_dis_np(z, np.asarray(wheel_speeds, float)) - z
+
+    def estimate(self) -> Optional[TickEstimate]:
+        """The estimate of the last tick (None before ``start``)."""
+        return self._last
+
+    def close(self):
+        self.landmark_stage.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- the steps of a tick ------------------------------------------------------------------
+    @staticmethod
+    def _checked_frame(ids, bearings):
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        Y = np.asarray(bearings, float).reshape(-1, 2)
+        if Y.shape[0] != ids.shape[0]:
+            raise ValueError(f"{ids.shape[0]} ids but {Y.shape[0]} bearings")
+        if np.unique(ids).size != ids.size:
+            raise ValueError("duplicate landmark ids in one bearing frame")
+        norms = np.linalg.norm(Y, axis=1) if Y.size else np.zeros(0)
+        if not np.all(np.isfinite(Y)) or np.any(norms < 1e-9):
+            raise ValueError("bearings must be finite, non-zero vectors")
+        return ids, Y
+
+    def _admit_new_landmarks(self, k, z_plus, ids, Y):
+        """Map rows of the frame; landmarks seen for the first time are initialised from their
+        bearing at z^+_k. Returns the frame and l_hat of its landmarks before this tick."""
+        s = self.settings
+        rows, new = self.map.admit(ids, k)
+        if new:
+            lm, Pm = initialise_from_bearings(z_plus, Y[new], s.landmark_init_depth,
+                                              s.landmark_init_sigma_along,
+                                              s.landmark_init_sigma_across)
+            self.map.initialise(rows[new], lm, Pm)
+        return _Frame(ids, Y, rows, new), self.map.means[rows].copy()
+
+    def _block_coordinate_sweeps(self, k, frame, z_plus, u, timing) -> np.ndarray:
+        """(P_k,l,j) for the landmarks seen at k, then (P_k,z) at l_hat_k (moving phase only),
+        ``bcd_sweeps`` times; the paper does one sweep, more re-solve both blocks, the
+        landmarks at the new window zeta*. Returns z_hat_k."""
+        s = self.settings
+        past = self.window.last(s.horizon)          # ticks k-N .. k-1 (fewer while k < N)
+        Z = np.vstack([self._window_state(r) for r in past] + [z_plus])
+        problem = self._landmark_problem(frame, past) if frame.rows.size else None
+        moving = k >= s.horizon
+        z_hat = z_plus
+        timing["landmarks"] = timing["state"] = 0.0
+        for _ in range(s.bcd_sweeps):
+            t1 = time.perf_counter()
+            if problem is not None:
+                self._solve_landmarks(frame, past, Z, problem)
+            t2 = time.perf_counter()
+            timing["landmarks"] += t2 - t1
+            if not moving:
+                break
+            Z = self._solve_states(k, frame, past, Z, u)
+            z_hat = Z[-1]
+            timing["state"] += time.perf_counter() - t2
+        return z_hat
+
+    def _solve_landmarks(self, frame, past, Z, problem=None):
+        """l_hat_k of the frame's landmarks: (P_k,l,j) over the window states Z (W, 3)."""
+        prior_mean, prior_info, Yw, Aw = problem or self._landmark_problem(frame, past)
+        means = self.map.means
+        means[frame.rows] = self.landmark_stage.solve(means[frame.rows], prior_mean, prior_info,
+                                                      Z.T, Yw, Aw, self._Rinv)
+
+    def _solve_states(self, k, frame, past, Z, u) -> np.ndarray:
+        """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z."""
+        start = past[0]
+        U = np.vstack([r.u_in for r in past[1:]] + [u])
+        frames = [self._state_frame(r.seen, r.bearings, k) for r in past] + \
+            [self._state_frame(frame.rows, frame.bearings, k)]
+        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames)
+        if self.settings.window_states == "smoothed":
+            self._smoothed = {start.k + i: Z[i] for i in range(Z.shape[0])}
+        return Z
+
+    def _update_arrival_cost(self, frame, z_plus, P_plus, l_before, fixed_pose_covariance=None):
+        """Pi_k: block-diagonal EKF correction at y_k of the seen landmark blocks, then of the
+        state block (unless the pose is known, tick 0). Returns Pi_zz,k."""
+        s = self.settings
+        covs = self.map.covariances
+        rows = frame.rows
+        if rows.size:
+            covs[rows] = self.arrival.correct_landmarks(z_plus, P_plus, l_before, covs[rows])
+        if fixed_pose_covariance is not None:
+            return fixed_pose_covariance
+        if not s.arrival_state_correction:
+            return P_plus
+        return self.arrival.correct_state(z_plus, P_plus, self.map.means[rows], covs[rows])
+
+    def _push_window(self, k, stamp_ns, frame, z_hat, P_zz, u, timing, t0) -> TickEstimate:
+        """Record tick k in the window and hand out its estimate."""
+        lm = self.map
+        self.window.push(TickRecord(k=k, stamp_ns=stamp_ns, z_hat=z_hat, P_zz=P_zz, u_in=u,
+                                    seen=frame.rows, bearings=frame.bearings,
+                                    l_hat=lm.means.copy(), P_ll=lm.covariances.copy()))
+        self.k = k
+        timing["total"] = time.perf_counter() - t0
+        ids = frame.ids
+        self._last = TickEstimate(
+            k=k, stamp_ns=stamp_ns, pose=z_hat.copy(), pose_covariance=P_zz.copy(),
+            landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
+            landmark_covariances=lm.covariances.copy(), seen_ids=ids.copy(),
+            new_ids=ids[frame.new].copy() if frame.new else np.zeros(0, dtype=np.int64),
+            timing=timing)
+        return self._last
+
+    # -- the subproblems' inputs --------------------------------------------------------------
+    def _landmark_problem(self, frame, past):
+        """Priors (l_hat_{k-N}, Pi_jj,k-N) and window bearings of (P_k,l,j) for the seen
+        landmarks. A landmark first seen after the window start has its initialisation as
+        prior."""
+        rows = frame.rows
+        lm = self.map
+        prior_mean = lm.initial_means[rows].copy()
+        prior_cov = lm.initial_covariances[rows].copy()
+        if past:
+            start = past[0]
+            old = lm.born[rows] <= start.k
+            prior_mean[old] = start.l_hat[rows[old]]
+            prior_cov[old] = start.P_ll[rows[old]]
+        frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
+        Yw, Aw = self._window_measurements(rows, frames)
+        return prior_mean, np.linalg.inv(prior_cov), Yw, Aw
+
+    def _state_frame(self, rows, bearings, k):
+        """(l_hat, y, Pi_jj) of the bearings of one window tick that enter (P_k,z): those of
+        landmarks tracked for at least ``state_landmark_min_age`` ticks (a parallax gate)."""
+        age = self.settings.state_landmark_min_age
+        if age:
+            keep = self.map.born[rows] <= k - age
+            rows, bearings = rows[keep], bearings[keep]
+        return self.map.means[rows], bearings, self.map.covariances[rows]
+
+    def _window_state(self, record: TickRecord) -> np.ndarray:
+        if self.settings.window_states == "smoothed":
+            return self._smoothed.get(record.k, record.z_hat)
+        return record.z_hat
+
+    def _window_measurements(self, rows, frames):
+        """Bearings Y (L, W, 2) and association A (L, W) of the seen landmarks over the window."""
+        L, W = rows.size, len(frames)
+        where = np.full(len(self.map), -1, dtype=np.int64)
+        where[rows] = np.arange(L)
+        Yw = np.zeros((L, W, 2))
+        Aw = np.zeros((L, W))
+        for w, (idx, y) in enumerate(frames):
+            r = where[idx]
+            sel = r >= 0
+            Yw[r[sel], w] = y[sel]
+            Aw[r[sel], w] = 1.0
+        return Yw, Aw

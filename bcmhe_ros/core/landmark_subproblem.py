@@ -1,0 +1,187 @@
+"""The per-landmark subproblem (P_k,l,j) of section IV-A and its parallel dispatch.
+
+    min_p ||p - l_hat_{k-N}||^2_{Pi_jj,k-N^-1} + sum_l a_l ||y_l - h(z_hat_l, p)||^2_{R_vis^-1}
+
+is solved with a fixed number of Gauss-Newton iterations (Algorithm 1: "a fixed number of
+iterations"), warm-started at the latest estimate. The iterations are unrolled into one
+CasADi SX function whose Jacobian dh/dl comes from CasADi's AD; it is mapped over a fixed
+batch of ``chunk`` landmarks. The work split is planned by ``plan_chunks`` (pure); the
+chunks are compiled C called through ctypes (``core.casadi_eval.NativeFunction``), which
+releases the GIL, so the shares of a ``ThreadPoolExecutor`` really run in parallel. Every landmark is computed by
+the same scalar code whatever chunk it lands in, so results are bit-identical for any
+number of workers.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import casadi as ca
+import numpy as np
+
+from .casadi_eval import NativeFunction
+from .models import bearing
+
+
+def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
+    """One landmark's unrolled, monotone Gauss-Newton solve of (P_k,l,j) for a window of W states.
+
+    Inputs: p0 (2) warm start, prior mean (2), prior information Pi^-1 (2x2),
+    Z (3xW) window states, Y (2xW) bearings, A (1xW) data association a_l, R_vis^-1 (2x2).
+    Output: p* (2) after the fixed number of iterations.
+    """
+    p0 = ca.SX.sym("p0", 2)
+    pm = ca.SX.sym("prior_mean", 2)
+    Pinv = ca.SX.sym("prior_info", 2, 2)
+    Z = ca.SX.sym("Z", 3, window)
+    Y = ca.SX.sym("Y", 2, window)
+    A = ca.SX.sym("A", 1, window)
+    Rinv = ca.SX.sym("Rinv", 2, 2)
+
+    ps = ca.SX.sym("p", 2)
+    H = Pinv
+    g = Pinv @ (ps - pm)
+    cost = (ps - pm).T @ Pinv @ (ps - pm)
+    for w in range(window):
+        hw = bearing(Z[:, w], ps)
+        Jw = ca.jacobian(hw, ps)          # dh/dl by CasADi AD
+        rw = Y[:, w] - hw
+        seen = A[0, w] > 0.5
+        # if_else keeps an unseen slot (padding, or p on top of the robot) out of the sum.
+        H = H + ca.if_else(seen, Jw.T @ Rinv @ Jw, ca.SX.zeros(2, 2))
+        g = g - ca.if_else(seen, Jw.T @ Rinv @ rw, ca.SX.zeros(2, 1))
+        cost = cost + ca.if_else(seen, rw.T @ Rinv @ rw, 0)
+    terms = ca.Function("gauss_newton_terms", [ps, pm, Pinv, Z, Y, A, Rinv], [H, g, cost])
+
+    cost_only = ca.Function("cost", [ps, pm, Pinv, Z, Y, A, Rinv], [cost])
+
+    # Gauss-Newton with a monotone step choice: of the steps {1, 1/2} x dp (dp capped at
+    # max_step) take the one of least cost, or stay if neither decreases it. Plain GN can
+    # oscillate on these large-residual problems; this keeps every iteration a descent.
+    p = p0
+    for _ in range(iterations):
+        H, g, c0 = terms(p, pm, Pinv, Z, Y, A, Rinv)
+        dp = -ca.solve(H, g)
+        dp = dp * ca.fmin(1.0, max_step / (ca.norm_2(dp) + 1e-300))
+        best_p, best_c = p, c0
+        for alpha in (0.5, 1.0):
+            cand = p + alpha * dp
+            c = cost_only(cand, pm, Pinv, Z, Y, A, Rinv)
+            better = c < best_c
+            best_p = ca.if_else(better, cand, best_p)
+            best_c = ca.if_else(better, c, best_c)
+        p = best_p
+    return ca.Function("landmark_subproblem", [p0, pm, Pinv, Z, Y, A, Rinv], [p],
+                       ["p0", "prior_mean", "prior_info", "Z", "Y", "A", "Rinv"], ["p"])
+
+
+CHUNK_SIZES = (8, 16, 32, 64, 128, 256)
+"""Compiled batch sizes (a serial map compiles to a loop: the code size does not grow with
+them). Each worker's share of a tick's landmarks is cut into chunks of the largest size, the
+rest goes to the smallest size that holds it (padded with trivial problems)."""
+
+
+PARALLEL_MIN = 256
+"""Below this many landmarks in a tick one thread does them all: handing work to the pool
+costs more than it saves (measured: 33 landmarks, 1.4 ms per tick alone, 2.5 ms split)."""
+
+
+def plan_chunks(L: int, workers: int, sizes=CHUNK_SIZES, parallel_min: int = None):
+    """How the landmark stage splits L landmark subproblems: one contiguous share per worker
+    (few, large tasks: the GIL is held only between calls; one share below ``parallel_min``),
+    each cut into chunks of the largest compiled size, the rest of a share in the smallest
+    size that holds it (padded).
+
+    Returns (groups, Lp): one list per share of chunks (row in the padded arrays, padded size,
+    first landmark, landmarks in it), and the padded total. Pure: no arrays, no threads.
+    """
+    parallel_min = PARALLEL_MIN if parallel_min is None else parallel_min
+    chunk = max(sizes)
+    share = L if L < parallel_min else -(-L // workers)
+    groups, Lp = [], 0
+    for first in range(0, L, share):
+        n, group = min(share, L - first), []
+        while n > 0:
+            size = chunk if n >= chunk else min(c for c in sizes if c >= n)
+            k = min(n, size)
+            group.append((Lp, size, first, k))
+            Lp, first, n = Lp + size, first + k, n - k
+        groups.append(group)
+    return groups, Lp
+
+
+class LandmarkStage:
+    """Solves (P_k,l,j) for every landmark seen at tick k, chunk by chunk over a thread pool.
+
+    One solver is built for the full window of N+1 states (compiled to C when possible); a
+    shorter window (k < N) is padded with unseen slots, which add exact zeros, so the result
+    equals that of a solver built for the shorter window, bit for bit.
+    """
+
+    def __init__(self, iterations: int, max_step: float, chunk: int, workers: int,
+                 window: int, compile_functions: bool = True):
+        self.iterations, self.max_step = int(iterations), float(max_step)
+        self.sizes = tuple(n for n in CHUNK_SIZES if n <= max(int(chunk), CHUNK_SIZES[0]))
+        self.workers, self.window = int(workers), int(window)
+        single = build_landmark_solver(self.window, self.iterations, self.max_step)
+        # Z (input 3) and Rinv (input 6) are shared by the whole chunk. Each chunk size is one
+        # compiled function, called through ctypes so worker threads run in parallel.
+        maps = [single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []) for n in self.sizes]
+        self._mapped = dict(zip(self.sizes, NativeFunction.many(maps, compile_functions)))
+        self._pool = ThreadPoolExecutor(max_workers=self.workers,
+                                        thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
+
+    def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
+        """Solve L independent landmark subproblems over a window of W <= N+1 states.
+
+        p0, prior_mean: (L, 2); prior_info: (L, 2, 2); Z: (3, W); Y: (L, W, 2); A: (L, W).
+        Returns p* (L, 2).
+        """
+        L = p0.shape[0]
+        if L == 0:
+            return np.zeros((0, 2))
+        W = self.window
+        w = Z.shape[1]
+        if w > W:
+            raise ValueError(f"window of {w} states, the solver was built for {W}")
+        if w < W:                          # pad the window: unseen slots at a copy of a state
+            Z = np.hstack([Z, np.repeat(Z[:, -1:], W - w, axis=1)])
+            Y = np.concatenate([Y, np.zeros((L, W - w, 2))], axis=1)
+            A = np.concatenate([A, np.zeros((L, W - w))], axis=1)
+        # chunk = (row in the padded arrays, padded size, first landmark, landmarks in it)
+        groups, Lp = plan_chunks(L, self.workers, self.sizes)
+        # Landmark-major C-order arrays: their memory is the column-major layout of the mapped
+        # inputs, so a chunk is a row slice handed to the compiled code without a copy. Each
+        # worker fills its own rows. Padding rows: a unit prior and no measurement (trivial).
+        P0 = np.empty((Lp, 2))
+        PM = np.empty((Lp, 2))
+        PI = np.empty((Lp, 2, 2))
+        YY = np.empty((Lp, W, 2))
+        AA = np.empty((Lp, W))
+        Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)   # (W, 3): column-major 3xW
+        Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
+        out = np.empty((Lp, 2))
+        result = np.empty((L, 2))
+
+        def run(group):
+            for row, size, first, k in group:
+                a, b, e = row, row + size, row + k
+                P0[a:e], PM[a:e] = p0[first:first + k], prior_mean[first:first + k]
+                PI[a:e] = np.swapaxes(prior_info[first:first + k], 1, 2)   # column-major blocks
+                YY[a:e], AA[a:e] = Y[first:first + k], A[first:first + k]
+                P0[e:b] = PM[e:b] = YY[e:b] = AA[e:b] = 0.0
+                PI[e:b] = np.eye(2)
+                self._mapped[size].call_into([P0[a:b], PM[a:b], PI[a:b], Zc, YY[a:b], AA[a:b], Rc],
+                                             [out[a:b]])
+                result[first:first + k] = out[a:e]
+
+        if self._pool is None or len(groups) == 1:
+            for group in groups:
+                run(group)
+        else:
+            list(self._pool.map(run, groups))
+        return result
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None

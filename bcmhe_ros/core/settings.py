@@ -1,0 +1,234 @@
+"""Settings of the BCD-MHE estimator: one typed dataclass, checked in one place.
+
+Each field maps one-to-one onto a ROS parameter of ``estimator_node`` (same name, same type)
+and onto a key of ``config/estimator.yaml``; its description and its valid range live in the
+field's metadata (``setting(...)``), which the parameter schema (``ros.parameters``), the
+README table and the checks below all read. Values the paper gives are the defaults; the
+choices it leaves open (``docs/design.md``) are fields too. This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from .robot import RobotParams
+
+WINDOW_STATE_MODES = ("filtered", "smoothed")
+BEARING_WEIGHTS = ("paper", "landmark_inflated")
+
+
+def setting(default, doc: str, *, low: Optional[float] = None, strict: bool = True,
+            size: Optional[int] = None, choices: Optional[tuple] = None):
+    """A settings field: ``doc`` (one line per README row), and its valid values: numbers (or
+    every entry of a ``size``-long list) ``> low`` (``>= low`` if not ``strict``), or one of
+    ``choices``."""
+    return field(default=default, metadata={"doc": " ".join(doc.split()), "low": low,
+                                            "strict": strict, "size": size,
+                                            "choices": choices})
+
+
+def describe(f: dataclasses.Field) -> str:
+    """The valid values of a settings field in words (for ParameterDescriptors and errors)."""
+    m = f.metadata
+    if m["choices"]:
+        return "one of " + ", ".join(repr(c) for c in m["choices"])
+    if f.type in ("bool", bool):
+        return "true or false"
+    what = f"{m['size']} numbers, each" if m["size"] else ("an integer" if f.type in ("int", int)
+                                                            else "a number")
+    if m["low"] is None:
+        return f"{what} finite"
+    return f"{what} {'>' if m['strict'] else '>='} {m['low']:g}"
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Parameters of Algorithm 1. Covariances are given as diagonals (variances)."""
+
+    # -- robot, eq:diff_drive ---------------------------------------------------------------
+    wheel_separation: float = setting(
+        0.043, "D [m], distance between the wheel sets (paper: 0.043; a real Jackal is ~0.43).",
+        low=0.0)
+    wheel_radius_right: float = setting(0.1, "R_r [m], right wheel radius.", low=0.0)
+    wheel_radius_left: float = setting(0.1, "R_l [m], left wheel radius.", low=0.0)
+    # -- clocks -----------------------------------------------------------------------------
+    dt_odo: float = setting(0.01, "Odometry period Delta_odo [s] (not given by the paper).",
+                            low=0.0)
+    dt_vis: float = setting(
+        0.1, "Visual period Delta_vis [s]; must be an integer multiple m of dt_odo.", low=0.0)
+    # -- noise (paper section VI) -----------------------------------------------------------
+    r_vis: tuple = setting((0.001, 0.001),
+                           "diag(R_vis), variance of each bearing-vector component [-].",
+                           low=0.0, size=2)
+    q_in: tuple = setting(
+        (1e-5, 1e-5, 1e-5),
+        "diag(Q_in), variance of the inertial increment [m^2, m^2, rad^2] (paper 1e-4 dt_vis).",
+        low=0.0, size=3)
+    q_odo: tuple = setting((0.009, 0.009),
+                           "diag(Q_odo), variance of the measured wheel speeds [(rad/s)^2].",
+                           low=0.0, strict=False, size=2)
+    # -- MHE --------------------------------------------------------------------------------
+    horizon: int = setting(
+        10, "N, number of visual periods in the window (window holds N+1 states).",
+        low=1, strict=False)
+    landmark_iterations: int = setting(
+        3, "Gauss-Newton iterations of each landmark subproblem (P_k,l,j) per tick.",
+        low=1, strict=False)
+    state_iterations: int = setting(
+        2, "Gauss-Newton iterations of the state subproblem (P_k,z) per tick.",
+        low=1, strict=False)
+    bcd_sweeps: int = setting(
+        1, "Block-coordinate sweeps per tick (landmarks, then state); the paper does 1.",
+        low=1, strict=False)
+    max_landmark_step: float = setting(
+        1.0, "Largest landmark move of one Gauss-Newton iteration [m] (step is scaled down "
+             "past it).", low=0.0)
+    window_states: str = setting(
+        "filtered", "States fed to (P_k,l,j): 'filtered' = z_hat_l as Algorithm 1 stores them "
+                    "(paper); 'smoothed' = the last state-subproblem solution zeta* over the "
+                    "window (variant).", choices=WINDOW_STATE_MODES)
+    state_bearing_weight: str = setting(
+        "paper", "Weight of a bearing in (P_k,z): 'paper' = R_vis^-1 as written; "
+                 "'landmark_inflated' = (R_vis + H_l Pi_jj H_l^T)^-1, which discounts landmarks "
+                 "that are still uncertain.", choices=BEARING_WEIGHTS)
+    state_landmark_min_age: int = setting(
+        0, "A landmark's bearings enter (P_k,z) once it has been tracked this many ticks (0 = at "
+           "once, the paper). A parallax gate: a young landmark's depth is still poor.",
+        low=0, strict=False)
+    arrival_state_correction: bool = setting(
+        True, "Correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the "
+              "predicted Pi+_zz: the block-diagonal EKF then cannot grow overconfident in the "
+              "pose.")
+    # -- initialisation ---------------------------------------------------------------------
+    initial_pose: tuple = setting(
+        (0.0, 0.0, 0.0), "z_0 [m, m, rad]: the known initial pose, origin of the map frame.",
+        size=3)
+    initial_pose_variance: tuple = setting(
+        (1e-6, 1e-6, 1e-6),
+        "diag(Pi_zz,0): the pose is known, so tiny (must stay > 0: Pi must be SPD).",
+        low=0.0, size=3)
+    landmark_init_depth: float = setting(
+        1.9, "Depth along the first bearing ray at which a new landmark is placed [m]. A landmark "
+             "usually enters the view at the sensor's range, so ~0.95 x range (circle: 2 m).",
+        low=0.0)
+    landmark_init_sigma_along: float = setting(
+        0.5, "Std-dev of a new landmark along its first ray [m] (~0.25 x range: depth "
+             "unobserved).", low=0.0)
+    landmark_init_sigma_across: float = setting(
+        0.1, "Std-dev of a new landmark across its first ray [m], before that ray is fused.",
+        low=0.0)
+    # -- execution --------------------------------------------------------------------------
+    workers: int = setting(
+        1, "Threads that solve landmark subproblems; results are identical for any count.",
+        low=1, strict=False)
+    chunk_size: int = setting(
+        256, "Most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
+        low=1, strict=False)
+    compile_functions: bool = setting(
+        True, "Compile the CasADi functions to C with the system compiler (cached in "
+              "~/.cache/bcmhe_ros); false, or no compiler, runs CasADi's virtual machine (~5x "
+              "slower).")
+
+    def __post_init__(self):
+        errors = [e for f in fields(self) for e in self._check(f)]
+        if not errors and self.dt_odo > 0 and self.dt_vis > 0:
+            ratio = self.dt_vis / self.dt_odo
+            if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+                errors.append(f"dt_vis ({self.dt_vis}) must be an integer multiple of dt_odo "
+                              f"({self.dt_odo})")
+        if errors:
+            raise ValueError("invalid estimator settings: " + "; ".join(errors))
+
+    def _check(self, f: dataclasses.Field) -> list:
+        """The errors of one field against its metadata (lists are normalised to tuples)."""
+        m, v, name = f.metadata, getattr(self, f.name), f.name
+        if m["choices"]:
+            return [] if v in m["choices"] else [f"{name} must be {describe(f)}, got {v!r}"]
+        if f.type == "bool":
+            return [] if isinstance(v, (bool, np.bool_)) else \
+                [f"{name} must be true or false, got {v!r}"]
+        if f.type == "int":
+            ok = not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= m["low"]
+            return [] if ok else [f"{name} must be an integer >= {m['low']}, got {v!r}"]
+        if m["size"]:
+            try:
+                arr = np.asarray(v, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                return [f"{name} must be a list of {m['size']} numbers, got {v!r}"]
+            if arr.size != m["size"]:
+                return [f"{name} must have {m['size']} entries, got {arr.size}"]
+            object.__setattr__(self, name, tuple(float(x) for x in arr))
+        arr = np.asarray(v)
+        ok = bool(np.all(np.isfinite(v)))
+        if ok and m["low"] is not None:
+            ok = bool(np.all(arr > m["low"]) if m["strict"] else np.all(arr >= m["low"]))
+        if not ok:
+            bound = "" if m["low"] is None else f" and {'>' if m['strict'] else '>='} {m['low']:g}"
+            return [f"{name} must be finite{bound}, got {v!r}"]
+        return []
+
+    # -- derived ----------------------------------------------------------------------------
+    @property
+    def m(self) -> int:
+        """Odometry sub-steps per visual period."""
+        return int(round(self.dt_vis / self.dt_odo))
+
+    @property
+    def robot(self) -> RobotParams:
+        return RobotParams(D=self.wheel_separation, R_r=self.wheel_radius_right,
+                           R_l=self.wheel_radius_left)
+
+    @property
+    def R_vis(self) -> np.ndarray:
+        return np.diag(self.r_vis)
+
+    @property
+    def Q_in(self) -> np.ndarray:
+        return np.diag(self.q_in)
+
+    @property
+    def Q_odo(self) -> np.ndarray:
+        return np.diag(self.q_odo)
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> "EstimatorSettings":
+        """Build from a dict (e.g. a YAML's ``ros__parameters``); unknown keys are an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown estimator setting(s): {', '.join(unknown)}")
+        kwargs = {}
+        for key, value in values.items():
+            kwargs[key] = tuple(value) if isinstance(value, (list, np.ndarray)) else value
+        return cls(**kwargs)
+
+    def replace(self, **changes) -> "EstimatorSettings":
+        return dataclasses.replace(self, **changes)
+
+
+PROFILES = {
+    "paper": {},
+    "consistent": {"state_bearing_weight": "landmark_inflated",
+                   "arrival_state_correction": False, "bcd_sweeps": 3,
+                   "state_landmark_min_age": 20},
+}
+"""Named setting sets. 'paper' is the paper's equations (the defaults). 'consistent' weighs
+bearings in (P_k,z) by the landmark uncertainty, lets only landmarks tracked for 2 s into
+(P_k,z), keeps the block-diagonal EKF from growing overconfident in the pose, and does 3
+block-coordinate sweeps per tick (README: why)."""
+
+
+def profile(name: str, **changes) -> "EstimatorSettings":
+    """EstimatorSettings of a named profile, with `changes` on top."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return EstimatorSettings(**{**PROFILES[name], **changes})
+
+
+def field_docs() -> dict:
+    """Field name -> description (the field metadata)."""
+    return {f.name: f.metadata["doc"] for f in fields(EstimatorSettings)}

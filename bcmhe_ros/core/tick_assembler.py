@@ -1,0 +1,379 @@
+"""Turn three independently arriving measurement streams into the estimator's visual ticks.
+
+``TickAssembler`` buffers wheel-speed samples, inertial increments and bearing frames by
+stamp and calls ``BcdMhe`` once a tick is complete. A tick's data and the decision that it is
+complete depend only on the order of messages WITHIN each stream, never on how the three
+streams interleave, so live DDS, bag replay and offline runs give bit-identical estimates.
+
+Clock grid. Tick 0 is the first bearing frame to arrive (its stamp is t_0); t_k = t_0 +
+k dt_vis, and the odometry stamps of period k are t_{k-1,i} = t_{k-1} + i dt_odo, i < m.
+
+Completeness. Each stream is a ``StreamBuffer`` that keeps ``last``, the newest stamp it
+delivered (inertial: the end stamp). Since a stream never goes back in time, once ``last``
+has reached a stamp, nothing at or before it can still come. Tick k >= 1 runs when
+
+* bearings: ``last >= t_k`` (y_k is there, or proven missing),
+* inertial: ``last >= t_k`` (u_{k-1}, ending at t_k, is there, or proven missing),
+* wheels: ``last >= t_k - dt_odo`` (each of the m samples is there, or proven missing).
+
+Imperfect input (each case counted under its key in ``counters`` and reported once through
+``log``; every later occurrence is counted only):
+
+* stamp older than ``last``: the message is rejected (``<s>_backwards``, and the total
+  ``stamp_backwards``); stamp equal to ``last``: rejected (``<s>_duplicate``).
+* non-finite wheel speeds or inertial increment: rejected (``<s>_nonfinite``); its stamp still
+  counts as delivered, so the sample is then treated as missing.
+* inertial increment whose interval is not [t_k - dt_vis, t_k]: rejected
+  (``inertial_bad_interval``).
+* stamps off the grid: rejected (``<s>_off_grid``); data older than t_0 when tick 0 starts is
+  dropped (``<s>_before_start``, informational: an estimator that joins late sees it).
+* bearing points that are non-finite (``points_nonfinite``) or shorter than 1e-9
+  (``points_zero``) are dropped, the frame is kept; every point of an id that appears more
+  than once in a frame is dropped (``points_duplicate_id``); all count in ``points_dropped``.
+* a missing wheel sample is filled by holding the previous sample (the last one of the
+  previous period for i = 0; the first available one, or zero speed, if there is none)
+  (``odometry_gaps``, one per filled sample).
+* a missing inertial increment is replaced by the odometry-predicted increment
+  f_dis(z_hat_{k-1}, omega_{k-1,0..m-1}) - z_hat_{k-1} (``inertial_missing``).
+* a missing bearing frame becomes an empty frame: the tick runs on odometry and inertial
+  data alone (``bearings_missing``).
+* after ``flush()`` forced ticks through, data for a period already processed is dropped
+  (``<s>_late``).
+
+``flush()`` runs every tick up to the newest bearing frame with whatever has arrived (for a
+stream that died or at the end of the data); it is the only call whose result depends on
+timing, and the node uses it only after a stream has been silent for a while.
+
+Nothing non-finite ever reaches the estimator. This module never imports rclpy.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import numpy as np
+
+from .algorithm import BcdMhe, TickEstimate
+from .measurements import BearingFrame, InertialDelta, WheelSpeeds
+from .settings import EstimatorSettings
+
+STREAMS = ('wheel_speeds', 'inertial', 'bearings')
+ZERO_BEARING_NORM = 1e-9
+"""Bearing points shorter than this are dropped (the estimator's own rejection threshold)."""
+INFORMATIONAL = frozenset({'wheel_speeds_before_start', 'inertial_before_start', 'ticks',
+                           'forced_ticks', 'wheel_speeds_received', 'inertial_received',
+                           'bearings_received'})
+"""Counters that do not mean something was wrong with the input."""
+
+
+def _counter_keys() -> list[str]:
+    keys = ['ticks', 'forced_ticks']
+    for s in STREAMS:
+        keys += [f'{s}_received', f'{s}_rejected', f'{s}_backwards', f'{s}_duplicate',
+                 f'{s}_off_grid', f'{s}_late', f'{s}_malformed']
+    keys += ['wheel_speeds_nonfinite', 'wheel_speeds_before_start', 'inertial_nonfinite',
+             'inertial_bad_interval', 'inertial_before_start', 'stamp_backwards',
+             'points_dropped', 'points_nonfinite', 'points_zero', 'points_duplicate_id',
+             'odometry_gaps', 'inertial_missing', 'bearings_missing']
+    return keys
+
+
+class StreamBuffer:
+    """One measurement stream: the newest stamp it delivered and the data waiting by stamp."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.last: Optional[int] = None      # newest stamp delivered (inertial: end stamp)
+        self.pending: dict = {}              # stamp -> data
+
+    def __len__(self) -> int:
+        return len(self.pending)
+
+    def reached(self, stamp: int) -> bool:
+        """Nothing at or before ``stamp`` can still come (the stream never goes back)."""
+        return self.last is not None and self.last >= stamp
+
+    def pop(self, stamp: int):
+        return self.pending.pop(stamp, None)
+
+
+class TickAssembler:
+    """Buffers measurement records and runs ``BcdMhe`` on complete ticks (rules: module doc).
+
+    ``add_*`` and ``flush`` return the TickEstimates they produced, oldest first.
+    ``log(reason)`` receives one line the first time each kind of problem occurs.
+    """
+
+    def __init__(self, settings: EstimatorSettings, estimator: Optional[BcdMhe] = None,
+                 log: Optional[Callable[[str], None]] = None):
+        self.settings = settings
+        self.m = settings.m
+        self.dt_odo_ns = int(round(settings.dt_odo * 1e9))
+        self.dt_vis_ns = self.m * self.dt_odo_ns
+        self.estimator = estimator if estimator is not None else BcdMhe(settings)
+        self._log = log
+        self.counters = {k: 0 for k in _counter_keys()}
+        self._logged: set = set()
+        # wheel_speeds: stamp -> (2,) omega; inertial: end stamp -> (3,) delta;
+        # bearings: stamp -> (ids (M,), bearings (M, 2))
+        self.streams = {s: StreamBuffer(s) for s in STREAMS}
+        self._t0: Optional[int] = None
+        self._t_prev: Optional[int] = None           # stamp of the last tick run
+        self._last_omega: Optional[np.ndarray] = None
+        self.last_estimate: Optional[TickEstimate] = None
+
+    # -- public -------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self._t_prev is not None
+
+    @property
+    def next_stamp_ns(self) -> Optional[int]:
+        """Stamp of the tick the assembler waits for (None before tick 0)."""
+        return None if self._t_prev is None else self._t_prev + self.dt_vis_ns
+
+    def pending(self) -> dict:
+        """Buffered records per stream (for diagnostics)."""
+        return {s: len(b) for s, b in self.streams.items()}
+
+    def problems(self) -> dict:
+        """The non-zero counters that mean some input was rejected, repaired or replaced."""
+        return {k: v for k, v in self.counters.items() if v and k not in INFORMATIONAL}
+
+    def add_wheel_speeds(self, rec: WheelSpeeds) -> list[TickEstimate]:
+        s = 'wheel_speeds'
+        self.counters[s + '_received'] += 1
+        omega = np.asarray(rec.omega, dtype=np.float64)
+        if omega.shape != (2,):
+            return self._reject(s, 'malformed', f'omega must have shape (2,), got {omega.shape}')
+        stamp = int(rec.stamp_ns)
+        if not self._in_order(s, stamp):
+            return []
+        if not np.all(np.isfinite(omega)):
+            return self._reject(s, 'nonfinite', f'non-finite wheel speeds {omega.tolist()} at '
+                                f'{stamp} ns; the sample counts as missing')
+        if self.started and not self._admit_wheel(stamp):
+            return []
+        self.streams[s].pending[stamp] = omega.copy()
+        return self._advance()
+
+    def add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
+        s = 'inertial'
+        self.counters[s + '_received'] += 1
+        delta = np.asarray(rec.delta, dtype=np.float64)
+        if delta.shape != (3,):
+            return self._reject(s, 'malformed', f'delta must have shape (3,), got {delta.shape}')
+        end = int(rec.end_ns)
+        if not self._in_order(s, end):
+            return []
+        if not np.all(np.isfinite(delta)):
+            return self._reject(s, 'nonfinite', f'non-finite increment {delta.tolist()} ending '
+                                f'at {end} ns; it counts as missing')
+        if int(rec.start_ns) != end - self.dt_vis_ns:
+            return self._reject(s, 'bad_interval', f'increment over [{rec.start_ns}, {end}] ns is '
+                                f'not one visual period of {self.dt_vis_ns} ns')
+        if self.started and not self._admit_inertial(end):
+            return []
+        self.streams[s].pending[end] = delta.copy()
+        return self._advance()
+
+    def add_bearings(self, rec: BearingFrame) -> list[TickEstimate]:
+        s = 'bearings'
+        self.counters[s + '_received'] += 1
+        ids = np.asarray(rec.ids)
+        Y = np.asarray(rec.bearings, dtype=np.float64)
+        if ids.ndim != 1 or not (ids.size == 0 or np.issubdtype(ids.dtype, np.integer)) or \
+                Y.shape != (ids.size, 2):
+            return self._reject(s, 'malformed', f'ids (M,) integers and bearings (M, 2) expected, '
+                                f'got {ids.shape} {ids.dtype} and {Y.shape}')
+        ids = ids.astype(np.int64)
+        stamp = int(rec.stamp_ns)
+        if not self._in_order(s, stamp):
+            return []
+        if self.started and (stamp - self._t0) % self.dt_vis_ns:
+            return self._reject(s, 'off_grid', f'frame at {stamp} ns is not on the visual grid '
+                                f't_0 + k {self.dt_vis_ns} ns (t_0 = {self._t0} ns)')
+        self.streams[s].pending[stamp] = self._clean_points(stamp, ids, Y)
+        return self._advance()
+
+    def note_malformed(self, stream: str, reason: str):
+        """Count a message that could not even be converted (called by the node)."""
+        if stream not in STREAMS:
+            raise ValueError(f'unknown stream {stream!r}')
+        self.counters[stream + '_received'] += 1
+        self._reject(stream, 'malformed', reason)
+
+    def flush(self) -> list[TickEstimate]:
+        """Run every tick up to the newest bearing frame, treating absent data as missing."""
+        return self._advance(force_until=self.streams['bearings'].last)
+
+    def close(self):
+        self.estimator.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- input checks -------------------------------------------------------------------
+    def _report(self, kind: str, reason: str):
+        self.counters[kind] += 1
+        if kind not in self._logged:
+            self._logged.add(kind)
+            if self._log is not None:
+                self._log(f'{kind}: {reason} (counted as {kind!r}; not logged again)')
+
+    def _reject(self, stream: str, kind: str, reason: str) -> list:
+        self.counters[stream + '_rejected'] += 1
+        self._report(f'{stream}_{kind}', reason)
+        return []
+
+    def _in_order(self, stream: str, stamp: int) -> bool:
+        buffer = self.streams[stream]
+        last = buffer.last
+        if last is not None and stamp < last:
+            self.counters['stamp_backwards'] += 1
+            self._reject(stream, 'backwards', f'stamp {stamp} ns is older than the previous '
+                         f'{last} ns; message rejected')
+            return False
+        if last is not None and stamp == last:
+            self._reject(stream, 'duplicate', f'second message stamped {stamp} ns; rejected')
+            return False
+        buffer.last = stamp
+        return True
+
+    def _admit_wheel(self, stamp: int) -> bool:
+        """Grid and lateness checks once t_0 is known."""
+        if stamp < self._t0:
+            self._report('wheel_speeds_before_start', f'sample at {stamp} ns precedes tick 0 '
+                         f'({self._t0} ns); dropped')
+            return False
+        if (stamp - self._t0) % self.dt_odo_ns:
+            self._reject('wheel_speeds', 'off_grid', f'sample at {stamp} ns is not on the '
+                         f'odometry grid t_0 + i {self.dt_odo_ns} ns (t_0 = {self._t0} ns)')
+            return False
+        if stamp < self._t_prev:
+            self._reject('wheel_speeds', 'late', f'sample at {stamp} ns belongs to a period '
+                         f'already processed')
+            return False
+        return True
+
+    def _admit_inertial(self, end: int) -> bool:
+        if end <= self._t0:
+            self._report('inertial_before_start', f'increment ending at {end} ns does not end '
+                         f'after tick 0 ({self._t0} ns); dropped')
+            return False
+        if (end - self._t0) % self.dt_vis_ns:
+            self._reject('inertial', 'off_grid', f'increment ending at {end} ns is not on the '
+                         f'visual grid (t_0 = {self._t0} ns)')
+            return False
+        if end <= self._t_prev:
+            self._reject('inertial', 'late', f'increment ending at {end} ns belongs to a tick '
+                         f'already processed')
+            return False
+        return True
+
+    def _clean_points(self, stamp: int, ids: np.ndarray, Y: np.ndarray):
+        keep = np.ones(ids.size, dtype=bool)
+        if ids.size:
+            uniq, counts = np.unique(ids, return_counts=True)
+            dup = np.isin(ids, uniq[counts > 1])
+            finite = np.all(np.isfinite(Y), axis=1)
+            with np.errstate(invalid='ignore', over='ignore'):
+                zero = finite & (np.linalg.norm(np.where(finite[:, None], Y, 1.0), axis=1)
+                                 < ZERO_BEARING_NORM)
+            for mask, kind, what in ((dup, 'points_duplicate_id', 'with an id that appears '
+                                      'more than once'),
+                                     (~finite & ~dup, 'points_nonfinite', 'non-finite'),
+                                     (zero & ~dup, 'points_zero', 'of (near) zero length')):
+                n = int(np.count_nonzero(mask))
+                if n:
+                    self.counters[kind] += n - 1
+                    self._report(kind, f'frame at {stamp} ns: dropped {n} point(s) {what}; '
+                                 f'the frame is kept')
+                    self.counters['points_dropped'] += n
+            keep = ~dup & finite & ~zero
+        if np.all(keep):
+            return ids, Y.copy()
+        return ids[keep], Y[keep]
+
+    # -- tick assembly ------------------------------------------------------------------
+    def _advance(self, force_until: Optional[int] = None) -> list[TickEstimate]:
+        out = []
+        st = self.streams
+        if not self.started:
+            if not st['bearings'].pending:
+                return out
+            out.append(self._start(min(st['bearings'].pending)))
+        while True:
+            t_k = self._t_prev + self.dt_vis_ns
+            forced = force_until is not None and t_k <= force_until
+            ready = (st['bearings'].reached(t_k) and st['inertial'].reached(t_k)
+                     and st['wheel_speeds'].reached(t_k - self.dt_odo_ns))
+            if not (ready or forced):
+                return out
+            if forced and not ready:
+                self.counters['forced_ticks'] += 1
+            out.append(self._step(t_k))
+
+    def _start(self, t0: int) -> TickEstimate:
+        self._t0 = t0
+        st = self.streams
+        ids, Y = st['bearings'].pop(t0)
+        self._t_prev = t0
+        for stream, admit in (('wheel_speeds', self._admit_wheel),
+                              ('inertial', self._admit_inertial)):
+            pending = st[stream].pending
+            for stamp in sorted(pending):
+                if not admit(stamp):
+                    del pending[stamp]
+        est = self.estimator.start(t0, ids, Y)
+        return self._done(est)
+
+    def _step(self, t_k: int) -> TickEstimate:
+        t_prev, m = self._t_prev, self.m
+        slots = [t_prev + i * self.dt_odo_ns for i in range(m)]
+        W = np.empty((m, 2))
+        st = self.streams
+        have = [st['wheel_speeds'].pop(t) for t in slots]
+        missing = [i for i, w in enumerate(have) if w is None]
+        if missing:
+            hold = self._last_omega
+            if hold is None:
+                hold = next((w for w in have if w is not None), np.zeros(2))
+            self._report_n('odometry_gaps', len(missing),
+                           f'{len(missing)} of the {m} wheel samples of [{t_prev}, {t_k}) ns '
+                           f'missing; filled by holding the previous sample')
+        for i, w in enumerate(have):
+            if w is None:
+                w = hold
+            W[i] = w
+            hold = w
+        self._last_omega = W[-1].copy()
+
+        u = st['inertial'].pop(t_k)
+        if u is None:
+            u = self.estimator.odometry_increment(W)
+            if not np.all(np.isfinite(u)):
+                u = np.zeros(3)
+            self._report_n('inertial_missing', 1, f'no inertial increment ending at {t_k} ns; '
+                           f'used the odometry-predicted increment instead')
+
+        frame = st['bearings'].pop(t_k)
+        if frame is None:
+            frame = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+            self._report_n('bearings_missing', 1, f'no bearing frame at {t_k} ns; the tick '
+                           f'runs without bearings')
+        ids, Y = frame
+        self._t_prev = t_k
+        est = self.estimator.step(t_k, W, u, ids, Y)
+        return self._done(est)
+
+    def _report_n(self, kind: str, n: int, reason: str):
+        self.counters[kind] += n - 1
+        self._report(kind, reason)
+
+    def _done(self, est: TickEstimate) -> TickEstimate:
+        self.counters['ticks'] += 1
+        self.last_estimate = est
+        return est

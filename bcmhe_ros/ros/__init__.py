@@ -1,0 +1,1 @@
+"""The ROS 2 layer: topics, QoS, parameters, message conversions and the estimator node."""

@@ -1,0 +1,144 @@
+"""Subproblem solvers and the arrival cost against independent computations."""
+import numpy as np
+from scipy.optimize import least_squares
+
+from bcmhe_ros.core.arrival_cost import ArrivalCost
+from bcmhe_ros.eval.synthetic import synthetic_landmark_tick
+from bcmhe_ros.core.landmark_subproblem import LandmarkStage
+from bcmhe_ros.core.models import Models
+from bcmhe_ros.core.robot import RobotParams
+from bcmhe_ros.core.state_subproblem import StateStage
+
+MODELS = Models(RobotParams(), 0.01, 10)
+
+
+def np_bearing(z, l):
+    d = l - z[:2]
+    c, s = np.cos(z[2]), np.sin(z[2])
+    b = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    return b / np.linalg.norm(d)
+
+
+def test_landmark_subproblem_reaches_the_scipy_optimum():
+    """(P_k,l,j) by our unrolled monotone Gauss-Newton reaches scipy's least-squares optimum.
+
+    Some synthetic landmarks have little parallax (a 0.5 rad arc), so we give it 60 iterations;
+    the estimator runs 3 per tick, warm-started at the previous tick's estimate."""
+    p0, prior_mean, prior_info, Z, Y, A, Rinv = synthetic_landmark_tick(20, 11, seed=3)
+    A[::3, ::2] = 0.0                                  # some landmarks unseen at some ticks
+    stage = LandmarkStage(iterations=60, max_step=1.0, chunk=8, workers=1, window=11)
+    p = stage.solve(p0, prior_mean, prior_info, Z, Y, A, Rinv)
+    Sr = np.linalg.cholesky(Rinv).T
+    for i in range(20):
+        Sp = np.linalg.cholesky(prior_info[i]).T
+
+        def res(q):
+            r = [Sp @ (q - prior_mean[i])]
+            r += [Sr @ (Y[i, w] - np_bearing(Z[:, w], q)) for w in range(Z.shape[1]) if A[i, w]]
+            return np.concatenate(r)
+
+        ref = least_squares(res, p0[i], xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+        np.testing.assert_allclose(p[i], ref, atol=1e-7)
+
+
+def test_landmark_stage_identical_for_any_worker_count_and_chunk_padding():
+    # 603 > PARALLEL_MIN, so the pool really splits the work (and the padding differs)
+    args = synthetic_landmark_tick(603, 11, seed=1)
+    outs = []
+    for workers, chunk in ((1, 256), (2, 256), (3, 8), (2, 24), (2, 64)):
+        stage = LandmarkStage(3, 1.0, chunk=chunk, workers=workers, window=11)
+        outs.append(stage.solve(*args))
+        stage.close()
+    for other in outs[1:]:
+        assert np.array_equal(outs[0], other)
+    # a landmark's result does not depend on which other landmarks share its chunk
+    stage = LandmarkStage(3, 1.0, chunk=8, workers=1, window=11)
+    sub = [a[5:17] if a.ndim and a.shape[0] == 603 else a for a in args]
+    assert np.array_equal(stage.solve(*sub), outs[0][5:17])
+
+
+def test_compiled_solver_equals_the_casadi_virtual_machine_bit_for_bit():
+    args = synthetic_landmark_tick(50, 11, seed=2)
+    vm = LandmarkStage(3, 1.0, chunk=16, workers=1, window=11, compile_functions=False)
+    cc = LandmarkStage(3, 1.0, chunk=16, workers=1, window=11, compile_functions=True)
+    assert np.array_equal(vm.solve(*args), cc.solve(*args))
+
+
+def test_short_window_is_padded_without_changing_the_result():
+    """While k < N the window is shorter: padding with unseen slots adds exact zeros."""
+    p0, pm, pi, Z, Y, A, R = synthetic_landmark_tick(20, 4, seed=6)
+    short = LandmarkStage(3, 1.0, chunk=8, workers=1, window=4).solve(p0, pm, pi, Z, Y, A, R)
+    padded = LandmarkStage(3, 1.0, chunk=8, workers=1, window=11).solve(p0, pm, pi, Z, Y, A, R)
+    assert np.array_equal(short, padded)
+
+
+def test_state_subproblem_reaches_the_scipy_optimum():
+    """(P_k,z) by our Gauss-Newton equals scipy's optimum of the same cost."""
+    rng = np.random.default_rng(5)
+    W = 11
+    truth = np.cumsum(np.vstack([[0, 0, 0.2], rng.normal([0.05, 0.01, 0.02], 0.01, (W - 1, 3))]), axis=0)
+    U = np.diff(truth, axis=0) + rng.normal(0, 0.003, (W - 1, 3))
+    L = rng.uniform(-2, 2, (15, 2)) + truth[-1, :2]
+    frames = []
+    for l in range(W):
+        idx = rng.choice(15, size=9, replace=False)
+        y = np.array([np_bearing(truth[l], L[j]) for j in idx]) + rng.normal(0, 0.03, (9, 2))
+        frames.append((L[idx], y, np.zeros((9, 2, 2))))
+    Q_in, R_vis = np.eye(3) * 1e-5, np.eye(2) * 1e-3
+    P_prior = np.diag([1e-4, 1e-4, 1e-4])
+    z_prior = truth[0] + [0.01, -0.01, 0.005]
+    Z0 = truth + rng.normal(0, 0.02, truth.shape)
+    stage = StateStage(iterations=6, Q_in=Q_in, R_vis=R_vis)
+    Z, _ = stage.solve(Z0, z_prior, P_prior, U, frames)
+
+    Sp = np.linalg.cholesky(np.linalg.inv(P_prior)).T
+    Si = np.linalg.cholesky(np.linalg.inv(Q_in)).T
+    Sv = np.linalg.cholesky(np.linalg.inv(R_vis)).T
+
+    def res(x):
+        X = x.reshape(W, 3)
+        r = [Sp @ (X[0] - z_prior)]
+        r += [Si @ (X[l + 1] - X[l] - U[l]) for l in range(W - 1)]
+        r += [Sv @ (y - np_bearing(X[l], lm)) for l, (Ls, Ys, _) in enumerate(frames) for lm, y in zip(Ls, Ys)]
+        return np.concatenate(r)
+
+    ref = least_squares(res, Z0.ravel(), xtol=1e-15, ftol=1e-15, gtol=1e-15).x.reshape(W, 3)
+    np.testing.assert_allclose(Z, ref, atol=1e-8)
+
+
+def test_arrival_cost_state_correction_equals_paper_gain_form():
+    """Information form == Pi+ - K_z H_z Pi+ with K_z = Pi+ H^T (H Pi+ H^T + R + H_l Pi_ll H_l^T)^-1."""
+    rng = np.random.default_rng(2)
+    ac = ArrivalCost(MODELS, np.eye(2) * 1e-3, np.eye(2) * 0.009)
+    z = np.array([0.3, 0.1, 0.4])
+    A = rng.normal(size=(3, 3))
+    P_plus = A @ A.T * 1e-3 + np.eye(3) * 1e-4
+    L = z[:2] + rng.uniform(-2, 2, (6, 2))
+    B = rng.normal(size=(6, 2, 2))
+    P_ll = B @ np.swapaxes(B, 1, 2) * 1e-2 + np.eye(2) * 1e-3
+    got = ac.correct_state(z, P_plus, L, P_ll)
+    _, Hz, Hl = MODELS.h_jac_batch(z, L)
+    H = Hz.reshape(12, 3)
+    Rb = np.zeros((12, 12))
+    for j in range(6):
+        Rb[2 * j:2 * j + 2, 2 * j:2 * j + 2] = 1e-3 * np.eye(2) + Hl[j] @ P_ll[j] @ Hl[j].T
+    K = P_plus @ H.T @ np.linalg.inv(H @ P_plus @ H.T + Rb)
+    np.testing.assert_allclose(got, P_plus - K @ H @ P_plus, rtol=1e-9, atol=1e-15)
+
+
+def test_arrival_cost_landmark_correction_equals_paper_gain_form():
+    """Joseph form == Pi_jj - K_j H_j Pi_jj with the paper's (typo-resolved) S_j."""
+    rng = np.random.default_rng(4)
+    R = np.eye(2) * 1e-3
+    ac = ArrivalCost(MODELS, R, np.eye(2) * 0.009)
+    z = np.array([0.0, 0.2, -0.3])
+    P_plus = np.diag([1e-3, 2e-3, 1e-3])
+    L = z[:2] + rng.uniform(-2, 2, (5, 2))
+    P_ll = np.stack([np.diag(rng.uniform(0.01, 0.5, 2)) for _ in range(5)])
+    got = ac.correct_landmarks(z, P_plus, L, P_ll)
+    _, Hz, Hl = MODELS.h_jac_batch(z, L)
+    for j in range(5):
+        S = Hl[j] @ P_ll[j] @ Hl[j].T + R + Hz[j] @ P_plus @ Hz[j].T
+        K = P_ll[j] @ Hl[j].T @ np.linalg.inv(S)
+        np.testing.assert_allclose(got[j], P_ll[j] - K @ Hl[j] @ P_ll[j], rtol=1e-9, atol=1e-15)
+        assert np.all(np.linalg.eigvalsh(got[j]) > 0)

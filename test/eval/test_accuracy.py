@@ -1,0 +1,149 @@
+"""Algorithm 1 end to end on the simulator: accuracy against ground truth, determinism, SPD.
+
+Unit-level behaviour of BcdMhe (wiring, bad input, settings) is in test/core/test_algorithm.py.
+
+Thresholds come from the Monte Carlo in the README (`python -m bcmhe_ros.eval.monte_carlo`): each is
+the worst value seen over its seeds with a margin, and far from what a broken estimator gives.
+"""
+import functools
+
+import numpy as np
+import pytest
+
+from bcmhe_ros.eval.evaluation import run_scenario, run_ticks, settings_for_scenario
+from sim_ros import Simulator, load_scenario
+
+
+def simulate(scenario, seed=0, **overrides):
+    cfg = load_scenario(scenario, overrides=overrides or None)
+    sim = Simulator(cfg, seed=seed)
+    truth = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
+    return cfg, sim.run(), truth
+
+
+@pytest.mark.parametrize("profile_name", ["paper", "consistent"])
+def test_noise_free_data_recovers_trajectory_and_map(profile_name):
+    cfg, ticks, truth = simulate("circle", noise_scale=0.0, duration=40.0)
+    r = run_ticks(ticks, truth, settings_for_scenario(cfg, profile_name))
+    s = r.summary()
+    # Increments and bearings are exact, odometry exact up to the zero-order hold. What is
+    # left is the error of the first seconds (landmarks initialised at a nominal depth) that
+    # the arrival-cost priors carry on: small with the parallax gate, ~2 cm without (README).
+    tol = NOISE_FREE_TOLERANCE[profile_name]
+    assert s["max_position_error_m"] < 2 * tol, s
+    assert s["final_position_error_m"] < tol, s
+    assert s["final_heading_error_rad"] < tol, s
+    assert s["final_landmark_error_m"] < tol, s
+    assert s["landmarks_known"] == len(truth)
+
+
+NOISE_FREE_TOLERANCE = {"paper": 0.04, "consistent": 0.005}
+
+
+def test_noise_free_paper_profile_with_parallax_gate_is_tight():
+    cfg, ticks, truth = simulate("circle", noise_scale=0.0, duration=40.0)
+    s = run_ticks(ticks, truth, settings_for_scenario(cfg, state_landmark_min_age=20)).summary()
+    assert s["final_position_error_m"] < 0.005 and s["final_landmark_error_m"] < 0.005, s
+
+
+@functools.lru_cache(maxsize=None)
+def circle_runs(profile_name):
+    cfg = load_scenario("circle")
+    return [run_scenario("circle", seed=seed, settings=settings_for_scenario(cfg, profile_name)).summary()
+            for seed in CIRCLE_SEEDS]
+
+
+CIRCLE_SEEDS = (0, 1, 2)
+# Monte Carlo, 10 seeds (README): worst final position error 0.179 m (paper) / 0.115 m
+# (consistent); worst final mean landmark error 0.160 / 0.094 m; wheel dead reckoning ends
+# 0.675 m off on average. A broken arrival cost or subproblem gives errors of metres.
+POSITION_BOUND = {"paper": 0.3, "consistent": 0.2}
+LANDMARK_BOUND = {"paper": 0.3, "consistent": 0.15}
+
+
+@pytest.mark.parametrize("profile_name", ["paper", "consistent"])
+def test_circle_converges_well_below_wheel_dead_reckoning(profile_name):
+    runs = circle_runs(profile_name)
+    for s in runs:
+        assert s["final_landmark_error_m"] < LANDMARK_BOUND[profile_name], s
+        assert s["final_position_error_m"] < POSITION_BOUND[profile_name], s
+        assert s["final_heading_error_rad"] < 0.1, s
+        assert s["final_position_error_m"] < s["dr_odometry_final_position_error_m"], s
+    final = np.mean([s["final_position_error_m"] for s in runs])
+    dead_reckoning = np.mean([s["dr_odometry_final_position_error_m"] for s in runs])
+    assert final < 0.4 * dead_reckoning, (final, dead_reckoning)
+
+
+def test_landmark_error_converges_from_its_initialisation():
+    cfg, ticks, truth = simulate("circle", seed=4)
+    r = run_ticks(ticks, truth, settings_for_scenario(cfg))
+    n = r.landmark_error.size
+    early = np.nanmean(r.landmark_error[5:n // 20])
+    late = r.landmark_error[n // 2:]
+    assert np.nanmax(late) < 0.3 * early, (early, np.nanmax(late))
+
+
+def test_consistent_profile_pose_covariance_is_consistent_and_paper_is_not():
+    """Mean NEES of the pose (3 dof) is of order 3 for 'consistent' and >> 3 for 'paper'."""
+    nees = {p: np.mean([s["mean_pose_nees"] for s in circle_runs(p)]) for p in ("paper", "consistent")}
+    assert 0.5 < nees["consistent"] < 30.0, nees
+    assert nees["paper"] > 100.0, nees
+
+
+def test_snake_mean_state_error_below_straight():
+    """The paper's claim (paper profile): wiggling excites the bearings, lowering the state error.
+
+    Monte Carlo, 10 seeds: mean position error 0.062 m (snake) vs 0.074 m (straight)."""
+    errs = {}
+    for scenario in ("straight", "snake"):
+        cfg = load_scenario(scenario)
+        errs[scenario] = np.mean([run_scenario(scenario, seed=seed, settings=settings_for_scenario(cfg))
+                                  .summary()["mean_position_error_m"] for seed in range(SNAKE_SEEDS)])
+    assert errs["snake"] < errs["straight"], errs
+
+
+SNAKE_SEEDS = 6
+
+
+def test_results_are_bit_identical_for_any_worker_count_and_repeated_runs():
+    cfg, ticks, truth = simulate("circle", duration=15.0)
+
+    def run(workers):
+        out = []
+        run_ticks(ticks, truth, settings_for_scenario(cfg, workers=workers, chunk_size=4),
+                  on_estimate=lambda t, e: out.append((e.pose, e.pose_covariance, e.landmarks,
+                                                       e.landmark_covariances)))
+        return out
+
+    a, b, c = run(1), run(2), run(1)
+    assert len(a) == len(ticks)
+    for x, y, z in zip(a, b, c):
+        for u, v, w in zip(x, y, z):
+            assert np.array_equal(u, v) and np.array_equal(u, w)
+
+
+def test_arrival_cost_covariances_stay_symmetric_positive_definite_over_a_long_run():
+    cfg, ticks, truth = simulate("circle", duration=300.0, **{"trajectory.radius": 2.0})
+    worst = {"pose": np.inf, "landmark": np.inf, "asym": 0.0}
+
+    def check(tick, e):
+        worst["pose"] = min(worst["pose"], np.linalg.eigvalsh(e.pose_covariance).min())
+        if e.landmark_covariances.size:
+            worst["landmark"] = min(worst["landmark"], np.linalg.eigvalsh(e.landmark_covariances).min())
+        worst["asym"] = max(worst["asym"], np.abs(e.pose_covariance - e.pose_covariance.T).max(),
+                            np.abs(e.landmark_covariances - np.swapaxes(e.landmark_covariances, 1, 2)).max())
+
+    run_ticks(ticks, truth, settings_for_scenario(cfg), on_estimate=check)
+    assert len(ticks) == 3001
+    assert worst["pose"] > 0 and worst["landmark"] > 0, worst
+    assert worst["asym"] == 0.0, worst
+
+
+def test_smoothed_window_variant_changes_the_landmark_inputs_and_stays_accurate():
+    cfg, ticks, truth = simulate("circle", seed=1, duration=30.0)
+    runs = {mode: run_ticks(ticks, truth, settings_for_scenario(cfg, window_states=mode))
+            for mode in ("filtered", "smoothed")}
+    assert not np.array_equal(runs["filtered"].estimated_poses, runs["smoothed"].estimated_poses)
+    for r in runs.values():
+        s = r.summary()
+        assert s["final_position_error_m"] < 0.3 and s["final_landmark_error_m"] < 0.3, s
