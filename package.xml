@@ -33,6 +33,9 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- threadpoolctl (the estimator pins BLAS to one thread): Debian/Ubuntu ship it as
+       python3-threadpoolctl; if your rosdep has no key for it, pip install -r requirements.txt. -->
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- CasADi: rosdep key `casadi-pip` (pip-only; there is no python3-casadi key). -->
   <exec_depend>casadi-pip</exec_depend>
   <!-- MCAP: no key for the `mcap` PyPI package was found in rosdep/python.yaml;

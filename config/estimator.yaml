@@ -1,12 +1,14 @@
-# Parameters of the BCD-MHE estimator node (bcmhe_ros/estimator_node.py), node name
-# bcmhe_estimator. Every key of EstimatorSettings (bcmhe_ros/settings.py) is a read-only
+# Parameters of the BCD-MHE estimator node (bcmhe_ros/ros/estimator_node.py), node name
+# bcmhe_estimator. Every key of EstimatorSettings (bcmhe_ros/core/settings.py) is a read-only
 # parameter of the same name and type, read once at start-up; a bad value stops the node.
 # ROS 2 parameters are statically typed: floats need a decimal point (1.0, not 1) and float
 # lists need float entries ([0.0, 0.0, 0.0]).
 #   ros2 run bcmhe_ros estimator_node --ros-args --params-file config/estimator.yaml
-# Values below match the "circle" scenario (config/circle.yaml) and the paper, section VI.
+# Values below are the defaults (profile 'anchored'); robot, clocks and noise match the
+# "circle" scenario (config/circle.yaml) and the paper, section VI.
 bcmhe_estimator:
   ros__parameters:
+    method: "anchored"                 # 'anchored' (default, README "The method") | 'bcd' (Algorithm 1 as written)
     # -- robot, eq:diff_drive ---------------------------------------------------------------
     wheel_separation: 0.043            # D [m]; paper 0.043 (a real Jackal is ~0.43)
     wheel_radius_right: 0.1            # R_r [m]; paper 0.1
@@ -19,11 +21,17 @@ bcmhe_estimator:
     q_in: [1.0e-5, 1.0e-5, 1.0e-5]     # diag(Q_in) [m^2, m^2, rad^2]; paper 1e-4 dt_vis I3
     q_odo: [0.009, 0.009]              # diag(Q_odo) [(rad/s)^2]; paper 0.009 I2
     # -- MHE --------------------------------------------------------------------------------
-    horizon: 10                        # N, visual periods in the window (N+1 states); our choice
+    horizon: 20                        # N, visual periods in the window (N+1 states); our choice
+    motion_links: "inertial+wheels"    # 'inertial' (paper) | 'wheels' | 'inertial+wheels'; 'bcd' needs 'inertial'
+    max_landmark_step: 1.0             # largest landmark move of one iteration [m]; our choice
+    # -- anchored ---------------------------------------------------------------------------
+    window_iterations: 2               # Gauss-Newton iterations of the window problem per tick
+    reentry_inflation: 1.0             # >= 1, on the conditional of a landmark seen again after leaving the window
+    conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)
+    # -- bcd (the paper's Algorithm 1) --------------------------------------------------------
     landmark_iterations: 3             # Gauss-Newton iterations of each (P_k,l,j) per tick; our choice
     state_iterations: 2                # Gauss-Newton iterations of (P_k,z) per tick; our choice
     bcd_sweeps: 1                      # block-coordinate sweeps per tick (landmarks, then state); paper 1
-    max_landmark_step: 1.0             # largest landmark move of one iteration [m]; our choice
     window_states: "filtered"          # 'filtered' (Algorithm 1 as written) | 'smoothed' (variant)
     state_bearing_weight: "paper"      # 'paper' = R_vis^-1 | 'landmark_inflated' (variant)
     state_landmark_min_age: 0          # ticks a landmark is tracked before its bearings enter (P_k,z);
@@ -39,7 +47,8 @@ bcmhe_estimator:
     landmark_init_sigma_across: 0.1    # std-dev across the first ray [m], before that ray is fused
     # -- execution --------------------------------------------------------------------------
     workers: 1                         # landmark-subproblem threads; results identical for any count
-    chunk_size: 256                    # most landmarks per compiled call: 8, 16, ..., 256
+    chunk_size: 256                    # bcd: most landmarks per compiled call: 8, 16, ..., 256
+    blas_threads: 1                    # BLAS/LAPACK threads (process-wide); 0 = leave alone
     compile_functions: true            # compile CasADi functions to C (cached in ~/.cache/bcmhe_ros)
     # -- node -------------------------------------------------------------------------------
     map_frame: "map"                   # frame of the estimates (REP-105)

@@ -21,10 +21,10 @@ SYSTEM = Path(__file__).resolve().parent / 'system'
 
 
 def pytest_sessionstart(session):
-    """Compile the estimator's CasADi functions for the default settings and both profiles
+    """Compile the estimator's CasADi functions for the default settings and every profile
     once, before any test starts a node in a subprocess that would otherwise compile them
     during its start-up (they are cached in ~/.cache/bcmhe_ros or $BCMHE_CACHE_DIR)."""
-    from bcmhe_ros.core.algorithm import BcdMhe
+    from bcmhe_ros.core.estimator import BcdMhe
     from bcmhe_ros.core.settings import PROFILES, profile
 
     for name in PROFILES:

@@ -1,7 +1,7 @@
 """``run_bag``: run the estimator over the measurements of an MCAP bag, offline, without DDS.
 
     python -m bcmhe_ros.bag.run_bag INPUT.mcap [-o OUTPUT.mcap] [--params-file config/estimator.yaml]
-            [--profile paper|consistent] [-p name:=value ...]
+            [--profile anchored|anchored_inertial|paper|consistent] [-p name:=value ...]
 
 Reads ``/wheel_speeds``, ``/inertial_delta`` and ``/bearings`` (``mcap_io.read_messages``, in
 log-time order; a truncated bag is read up to its last complete chunk), feeds them through

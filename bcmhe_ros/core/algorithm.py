@@ -1,6 +1,6 @@
 """Algorithm 1 of the paper: block-coordinate descent in MHE for SLAM.
 
-``BcdMhe.start`` is tick 0 (lines 1-3: the known pose z_0, bearings y_0); ``BcdMhe.step`` one
+``Algorithm1.start`` is tick 0 (lines 1-3: the known pose z_0, bearings y_0); ``Algorithm1.step`` one
 visual tick k >= 1 from the m wheel-speed samples of [t_{k-1}, t_k), the inertial increment
 u_{k-1} and the bearings y_k, as four named steps:
 
@@ -22,12 +22,13 @@ measurements only. This module never imports rclpy.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
 from .arrival_cost import ArrivalCost
+from .estimate import TickEstimate
 from .landmark_init import initialise_from_bearings
 from .landmark_map import LandmarkMap
 from .landmark_subproblem import LandmarkStage
@@ -35,22 +36,6 @@ from .models import Models
 from .settings import EstimatorSettings
 from .state_subproblem import StateStage
 from .window import TickRecord, Window
-
-
-@dataclass(frozen=True)
-class TickEstimate:
-    """What the estimator knows after visual tick k."""
-
-    k: int
-    stamp_ns: int
-    pose: np.ndarray                 # (3,) z_hat_k [m, m, rad], map frame, theta unwrapped
-    pose_covariance: np.ndarray      # (3,3) Pi_zz,k
-    landmark_ids: np.ndarray         # (n,) ids of every known landmark, in first-seen order
-    landmarks: np.ndarray            # (n,2) l_hat_k [m]
-    landmark_covariances: np.ndarray  # (n,2,2) Pi_jj,k
-    seen_ids: np.ndarray             # (M,) ids seen at k
-    new_ids: np.ndarray              # ids first seen at k
-    timing: dict = field(default_factory=dict)  # seconds per stage of this tick
 
 
 @dataclass
@@ -63,8 +48,9 @@ class _Frame:
     new: list              # positions (in ids) of the landmarks first seen now
 
 
-class BcdMhe:
-    """The distributed block-coordinate MHE (Algorithm 1) over known-association bearings."""
+class Algorithm1:
+    """The distributed block-coordinate MHE of the paper (Algorithm 1, block-diagonal EKF
+    arrival cost), as written; selected by ``method: bcd`` (profiles ``paper``, ``consistent``)."""
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = s = settings or EstimatorSettings()
@@ -94,7 +80,7 @@ class BcdMhe:
     def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known), y_0 initialises and refines the first landmarks."""
         if self.started:
-            raise RuntimeError("BcdMhe.start called twice")
+            raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
         ids, Y = self._checked_frame(ids, bearings)
@@ -120,7 +106,7 @@ class BcdMhe:
         inertial: (3,) u_{k-1}; ids (M,), bearings (M, 2): y_k in the body frame.
         """
         if not self.started:
-            raise RuntimeError("BcdMhe.step before BcdMhe.start")
+            raise RuntimeError("step before start")
         W = np.asarray(wheel_speeds, float)
         if W.shape != (self.settings.m, 2):
             raise ValueError(f"wheel_speeds must be ({self.settings.m}, 2), got {W.shape}")

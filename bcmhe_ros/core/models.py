@@ -89,6 +89,13 @@ class Models:
         self.f_dis = ca.Function("f_dis", [z, W], [zi], ["z", "W"], ["z_m"])
         self.predict = ca.Function("predict", [z, P, W, Q], [zi, Pi],
                                    ["z", "P", "W", "Q_odo"], ["z_m", "P_m"])
+        # The wheel-odometry link of one visual period: z_m = f_dis(z, W), its Jacobian
+        # F = d z_m / d z, and the covariance the wheel noise gives it, the prediction above
+        # from P = 0 (sum of F.. G_i Q_odo G_i^T F..^T over the m sub-steps).
+        self.wheel_link = ca.Function(
+            "wheel_link", [z, W, Q], [zi, ca.densify(ca.jacobian(zi, z)),
+                                      ca.densify(ca.substitute(Pi, P, ca.SX.zeros(3, 3)))],
+            ["z", "W", "Q_odo"], ["z_m", "F", "Sigma"])
 
         y = bearing(z, l)
         self.h = ca.Function("h", [z, l], [y], ["z", "l"], ["y"])
@@ -102,6 +109,8 @@ class Models:
         self._f_dis_fast = BufferedFunction(self.f_dis)
         self._h_jac_fast = compiled(self.h_jac, compile_functions)
         self._h_jac_maps = {}
+        self._wheel_link = compiled(self.wheel_link, compile_functions)
+        self._wheel_link_maps = {}
 
     # numpy conveniences -------------------------------------------------------------------
     def predict_np(self, z, P, W, Q_odo):
@@ -112,6 +121,20 @@ class Models:
     def f_dis_np(self, z, W):
         """f_dis,m(z, omega_{k,0:m-1}); W is (m, 2)."""
         return self._f_dis_fast(z, np.asarray(W, float).T)[0].ravel()
+
+    def wheel_links(self, Z, Ws, Q_odo):
+        """The wheel links of n periods: Z (n, 3) start states, Ws (n, m, 2) wheel speeds.
+
+        Returns z_m (n, 3), F (n, 3, 3), Sigma (n, 3, 3) (see ``wheel_link``)."""
+        Z = np.asarray(Z, float).reshape(-1, 3)
+        n, m = Z.shape[0], self.m
+        f = self._wheel_link_maps.get(n)
+        if f is None:
+            f = self._wheel_link_maps[n] = BufferedFunction(self._wheel_link.map(n, "serial"))
+        W = np.asarray(Ws, float).reshape(n, m, 2)
+        zm, F, S = f(Z.T, W.transpose(2, 0, 1).reshape(2, n * m),
+                     np.tile(np.asarray(Q_odo, float), (1, n)))
+        return zm.T, F.reshape(3, n, 3).transpose(1, 0, 2), S.reshape(3, n, 3).transpose(1, 0, 2)
 
     def h_jac_batch(self, Z, L):
         """h, H_z, H_l for n pairs: Z (n,3) poses (or one (3,) pose), L (n,2) landmarks.

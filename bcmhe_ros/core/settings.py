@@ -18,6 +18,8 @@ from .robot import RobotParams
 
 WINDOW_STATE_MODES = ("filtered", "smoothed")
 BEARING_WEIGHTS = ("paper", "landmark_inflated")
+METHODS = ("anchored", "bcd")
+MOTION_LINKS = ("inertial+wheels", "inertial", "wheels")
 
 
 def setting(default, doc: str, *, low: Optional[float] = None, strict: bool = True,
@@ -46,8 +48,16 @@ def describe(f: dataclasses.Field) -> str:
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Parameters of Algorithm 1. Covariances are given as diagonals (variances)."""
+    """Parameters of the estimator. Covariances are given as diagonals (variances).
 
+    ``method`` picks the estimator; the fields under "bcd" apply to the paper's Algorithm 1
+    only, those under "anchored" to the anchored MHE only, the others to both."""
+
+    method: str = setting(
+        "anchored", "'anchored' = the anchored block-coordinate MHE (default: conditional "
+                    "arrival cost, landmarks eliminated in the state subproblem, README 'The "
+                    "method'); 'bcd' = the paper's Algorithm 1 as written (profiles 'paper', "
+                    "'consistent').", choices=METHODS)
     # -- robot, eq:diff_drive ---------------------------------------------------------------
     wheel_separation: float = setting(
         0.043, "D [m], distance between the wheel sets (paper: 0.043; a real Jackal is ~0.43).",
@@ -72,34 +82,52 @@ class EstimatorSettings:
                            low=0.0, strict=False, size=2)
     # -- MHE --------------------------------------------------------------------------------
     horizon: int = setting(
-        10, "N, number of visual periods in the window (window holds N+1 states).",
+        20, "N, number of visual periods in the window (window holds N+1 states).",
         low=1, strict=False)
-    landmark_iterations: int = setting(
-        3, "Gauss-Newton iterations of each landmark subproblem (P_k,l,j) per tick.",
-        low=1, strict=False)
-    state_iterations: int = setting(
-        2, "Gauss-Newton iterations of the state subproblem (P_k,z) per tick.",
-        low=1, strict=False)
-    bcd_sweeps: int = setting(
-        1, "Block-coordinate sweeps per tick (landmarks, then state); the paper does 1.",
-        low=1, strict=False)
+    motion_links: str = setting(
+        "inertial+wheels", "What links consecutive window states: 'inertial' = zeta_{l+1} = "
+                           "zeta_l + u_l + d_l (the paper), 'wheels' = the wheel odometry "
+                           "f_dis with G Q_odo G^T, 'inertial+wheels' = both ('bcd': "
+                           "'inertial' only).", choices=MOTION_LINKS)
     max_landmark_step: float = setting(
         1.0, "Largest landmark move of one Gauss-Newton iteration [m] (step is scaled down "
              "past it).", low=0.0)
+    # -- anchored ---------------------------------------------------------------------------
+    window_iterations: int = setting(
+        2, "anchored: Gauss-Newton iterations of the window problem per tick (each step "
+           "halved until the cost decreases).", low=1, strict=False)
+    reentry_inflation: float = setting(
+        1.0, "anchored: factor >= 1 on the conditional covariance a landmark seen again after "
+             "leaving the window re-enters with (its correlations with the rest of the old map "
+             "are not kept).", low=1.0, strict=False)
+    conditional_inflation: float = setting(
+        2.0, "anchored: factor >= 1 on each landmark's covariance conditional on the newest "
+             "pose, for the correlations the star-shaped arrival cost drops (README).",
+        low=1.0, strict=False)
+    # -- bcd (the paper's Algorithm 1) ------------------------------------------------------
+    landmark_iterations: int = setting(
+        3, "bcd: Gauss-Newton iterations of each landmark subproblem (P_k,l,j) per tick.",
+        low=1, strict=False)
+    state_iterations: int = setting(
+        2, "bcd: Gauss-Newton iterations of the state subproblem (P_k,z) per tick.",
+        low=1, strict=False)
+    bcd_sweeps: int = setting(
+        1, "bcd: block-coordinate sweeps per tick (landmarks, then state); the paper does 1.",
+        low=1, strict=False)
     window_states: str = setting(
-        "filtered", "States fed to (P_k,l,j): 'filtered' = z_hat_l as Algorithm 1 stores them "
+        "filtered", "bcd: states fed to (P_k,l,j): 'filtered' = z_hat_l as Algorithm 1 stores them "
                     "(paper); 'smoothed' = the last state-subproblem solution zeta* over the "
                     "window (variant).", choices=WINDOW_STATE_MODES)
     state_bearing_weight: str = setting(
-        "paper", "Weight of a bearing in (P_k,z): 'paper' = R_vis^-1 as written; "
+        "paper", "bcd: weight of a bearing in (P_k,z): 'paper' = R_vis^-1 as written; "
                  "'landmark_inflated' = (R_vis + H_l Pi_jj H_l^T)^-1, which discounts landmarks "
                  "that are still uncertain.", choices=BEARING_WEIGHTS)
     state_landmark_min_age: int = setting(
-        0, "A landmark's bearings enter (P_k,z) once it has been tracked this many ticks (0 = at "
+        0, "bcd: a landmark's bearings enter (P_k,z) once it has been tracked this many ticks (0 = at "
            "once, the paper). A parallax gate: a young landmark's depth is still poor.",
         low=0, strict=False)
     arrival_state_correction: bool = setting(
-        True, "Correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the "
+        True, "bcd: correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the "
               "predicted Pi+_zz: the block-diagonal EKF then cannot grow overconfident in the "
               "pose.")
     # -- initialisation ---------------------------------------------------------------------
@@ -125,8 +153,13 @@ class EstimatorSettings:
         1, "Threads that solve landmark subproblems; results are identical for any count.",
         low=1, strict=False)
     chunk_size: int = setting(
-        256, "Most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
+        256, "bcd: most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
         low=1, strict=False)
+    blas_threads: int = setting(
+        1, "Threads of the BLAS/LAPACK library (process-wide, set when the estimator is built; "
+           "0 leaves it alone). Its matrices are small: on 2 busy cores a multi-threaded "
+           "OpenBLAS made eigh/svd of a 69 x 69 matrix 20x slower (10 ms against 0.45 ms).",
+        low=0, strict=False)
     compile_functions: bool = setting(
         True, "Compile the CasADi functions to C with the system compiler (cached in "
               "~/.cache/bcmhe_ros); false, or no compiler, runs CasADi's virtual machine (~5x "
@@ -139,6 +172,9 @@ class EstimatorSettings:
             if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
                 errors.append(f"dt_vis ({self.dt_vis}) must be an integer multiple of dt_odo "
                               f"({self.dt_odo})")
+        if self.method == "bcd" and self.motion_links != "inertial":
+            errors.append(f"motion_links must be 'inertial' for method 'bcd', got "
+                          f"{self.motion_links!r}")
         if errors:
             raise ValueError("invalid estimator settings: " + "; ".join(errors))
 
@@ -210,16 +246,21 @@ class EstimatorSettings:
         return dataclasses.replace(self, **changes)
 
 
+_PAPER = {"method": "bcd", "horizon": 10, "motion_links": "inertial"}
 PROFILES = {
-    "paper": {},
-    "consistent": {"state_bearing_weight": "landmark_inflated",
+    "anchored": {},
+    "anchored_inertial": {"motion_links": "inertial"},
+    "paper": dict(_PAPER),
+    "consistent": {**_PAPER, "state_bearing_weight": "landmark_inflated",
                    "arrival_state_correction": False, "bcd_sweeps": 3,
                    "state_landmark_min_age": 20},
 }
-"""Named setting sets. 'paper' is the paper's equations (the defaults). 'consistent' weighs
-bearings in (P_k,z) by the landmark uncertainty, lets only landmarks tracked for 2 s into
-(P_k,z), keeps the block-diagonal EKF from growing overconfident in the pose, and does 3
-block-coordinate sweeps per tick (README: why)."""
+"""Named setting sets. 'anchored' is the default (the field defaults). 'anchored_inertial' is
+the same estimator without the wheel-odometry links (the information of the paper's MHE).
+'paper' is the paper's Algorithm 1 and equations as written. 'consistent' is 'paper' with
+bearings in (P_k,z) weighted by the landmark uncertainty, only landmarks tracked for 2 s in
+(P_k,z), no EKF state correction and 3 sweeps per tick (README: why)."""
+DEFAULT_PROFILE = "anchored"
 
 
 def profile(name: str, **changes) -> "EstimatorSettings":

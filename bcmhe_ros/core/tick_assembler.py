@@ -52,7 +52,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .algorithm import BcdMhe, TickEstimate
+from .estimate import TickEstimate
+from .estimator import BcdMhe
 from .measurements import BearingFrame, InertialDelta, WheelSpeeds
 from .settings import EstimatorSettings
 

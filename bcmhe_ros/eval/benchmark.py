@@ -22,17 +22,18 @@ from sim_ros import Simulator, load_scenario
 
 from ..core.landmark_subproblem import LandmarkStage
 from ..core.models import bearing as h
-from ..core.settings import EstimatorSettings
+from ..core.settings import DEFAULT_PROFILE, EstimatorSettings, profile
 from .evaluation import settings_for_scenario
 from .feed import feed_ticks
 from .synthetic import synthetic_landmark_tick
 
 
-def tick_latency(scenario: str, workers: int, seed: int = 0, horizon: int = 10):
+def tick_latency(scenario: str, workers: int, seed: int = 0, horizon: int = 10,
+                 profile_name: str = DEFAULT_PROFILE):
     """Latency [s] of every BcdMhe.step (its own ``timing['total']``) over one run of
     `scenario` after tick 0, and the landmarks seen per tick."""
     cfg = load_scenario(scenario)
-    settings = settings_for_scenario(cfg, workers=workers, horizon=horizon)
+    settings = settings_for_scenario(cfg, profile_name, workers=workers, horizon=horizon)
     ticks = Simulator(cfg, seed=seed).run()     # simulate first: only the estimator is timed
     lat, seen = [], []
     for tick, e in feed_ticks(ticks, settings):
@@ -117,19 +118,25 @@ def main(argv=None):
     parser.add_argument("--scenario", default="circle", help="scenario for the tick latency")
     parser.add_argument("--landmarks", type=int, default=1000, help="landmarks seen at once")
     parser.add_argument("--repeats", type=int, default=30, help="repetitions of the landmark stage")
-    parser.add_argument("--horizon", type=int, default=10, help="N")
+    parser.add_argument("--horizon", type=int, default=10, help="N of the tick-latency rows "
+                        "(the default profile also runs at its own N) and the landmark stage")
     args = parser.parse_args(argv)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}")
-    print(f"\n## Per visual tick, {args.scenario}, N = {args.horizon} (BcdMhe.step wall time)\n")
-    print("| workers | ticks | landmarks seen per tick (mean) | p50 [ms] | p99 [ms] | max [ms] |")
-    print("|---|---|---|---|---|---|")
-    for workers in (1, 2):
-        lat, seen = tick_latency(args.scenario, workers, horizon=args.horizon)
+    print(f"\n## Per visual tick, {args.scenario} (BcdMhe.step wall time)\n")
+    print("| profile | N | workers | ticks | landmarks seen per tick (mean) | p50 [ms] | p99 [ms] "
+          "| max [ms] |")
+    print("|---|---|---|---|---|---|---|---|")
+    own_n = profile(DEFAULT_PROFILE).horizon
+    rows = [(DEFAULT_PROFILE, args.horizon, 1), (DEFAULT_PROFILE, args.horizon, 2)]
+    rows += [(DEFAULT_PROFILE, own_n, 1)] if own_n != args.horizon else []
+    rows += [("paper", args.horizon, 1), ("paper", args.horizon, 2)]
+    for name, n, workers in rows:
+        lat, seen = tick_latency(args.scenario, workers, horizon=n, profile_name=name)
         ms = lat * 1e3
-        print(f"| {workers} | {ms.size} | {seen.mean():.1f} | {np.percentile(ms, 50):.2f} | "
-              f"{np.percentile(ms, 99):.2f} | {ms.max():.2f} |")
+        print(f"| {name} | {n} | {workers} | {ms.size} | {seen.mean():.1f} | "
+              f"{np.percentile(ms, 50):.2f} | {np.percentile(ms, 99):.2f} | {ms.max():.2f} |")
 
     settings = EstimatorSettings(horizon=args.horizon)
     print(f"\n## Landmark stage alone: {args.landmarks} landmarks seen in one tick, "

@@ -12,7 +12,7 @@ import numpy as np
 
 from sim_ros import Simulator, load_scenario
 
-from ..core.settings import PROFILES
+from ..core.settings import DEFAULT_PROFILE, PROFILES
 from .evaluation import run_scenario, settings_for_scenario
 
 
@@ -71,7 +71,7 @@ def plot_run(result, landmarks_truth: dict, path: str, title: str):
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="circle", help="config/<name>.yaml or a YAML path")
-    parser.add_argument("--profile", default="paper", choices=list(PROFILES))
+    parser.add_argument("--profile", default=DEFAULT_PROFILE, choices=list(PROFILES))
     parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the YAML's)")
     parser.add_argument("--workers", type=int, default=1, help="landmark-solve threads")
     parser.add_argument("--plot", default=None, help="PNG path (default runs/<scenario>.png)")

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..core.angles import wrap_angle
 from ..core.models import Models
-from ..core.settings import EstimatorSettings, profile
+from ..core.settings import DEFAULT_PROFILE, EstimatorSettings, profile
 from sim_ros import Simulator, load_scenario
 
 from .feed import feed_ticks
@@ -125,7 +125,7 @@ def run_scenario(scenario: str = "circle", seed: Optional[int] = None,
     return run_ticks(sim.ticks(), truth, settings, on_estimate=on_estimate)
 
 
-def settings_for_scenario(cfg, profile_name: str = "paper", **changes) -> EstimatorSettings:
+def settings_for_scenario(cfg, profile_name: str = DEFAULT_PROFILE, **changes) -> EstimatorSettings:
     """Estimator settings whose robot, clocks, noise model and landmark initialisation match a
     scenario's config (the init depth follows the sensor's range, a sensor spec, not truth)."""
     base = profile(profile_name)

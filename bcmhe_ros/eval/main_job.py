@@ -1,6 +1,6 @@
 """The main job: simulate a scenario, estimate it live over DDS, record everything, score it.
 
-    python -m bcmhe_ros.eval.main_job [--scenario circle] [--profile paper] [--rate 0]
+    python -m bcmhe_ros.eval.main_job [--scenario circle] [--profile anchored] [--rate 0]
                                       [--out runs/] [--duration S] [--seed N] [--timeout S]
 
 Three steps, ``plan`` -> ``run`` -> ``report``:
@@ -58,7 +58,7 @@ from sim_ros.scenario import load_scenario
 
 from ..bag.evaluate import evaluate_bag, format_summary
 from ..bag.mcap_io import read_raw_messages
-from ..core.settings import PROFILES, EstimatorSettings, profile
+from ..core.settings import DEFAULT_PROFILE, PROFILES, EstimatorSettings, profile
 from ..ros import conversions as conv
 from ..ros import topics
 from ..ros.node_main import isolate_dds_defaults
@@ -394,7 +394,7 @@ def report(p: Plan, o: Outcome) -> int:
     print(f'bag: {p.bag}')
     hint = overrides_args(changed_settings(p.settings, profile(p.profile)))
     offline = shlex.join(['python', '-m', 'bcmhe_ros.bag.run_bag', str(p.bag)]
-                         + (['--profile', p.profile] if p.profile != 'paper' else []) + hint)
+                         + (['--profile', p.profile] if p.profile != DEFAULT_PROFILE else []) + hint)
     live = shlex.join(['ros2', 'run', PACKAGE, 'estimator_node', '--ros-args',
                        '--params-file', 'config/estimator.yaml',
                        *overrides_args(changed_settings(p.settings, p.yaml_settings))])
@@ -416,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--scenario', default='circle',
                         help="'circle', 'straight', 'snake' or a scenario YAML "
                              "(default: %(default)s)")
-    parser.add_argument('--profile', default='paper', choices=sorted(PROFILES),
+    parser.add_argument('--profile', default=DEFAULT_PROFILE, choices=sorted(PROFILES),
                         help='estimator settings profile (default: %(default)s)')
     parser.add_argument('--rate', type=float, default=0.0,
                         help='sim pacing: 1.0 real time, 0 as fast as possible without loss '

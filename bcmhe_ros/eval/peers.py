@@ -5,23 +5,25 @@
   increments (the more accurate motion input: Q_in vs the wheels' G Q_odo G^T), corrected with
   every bearing, landmarks initialised exactly as the BCD-MHE initialises them.
 * ``full_information_smoother`` — the batch problem (P_k,ba) over the WHOLE run (N = k, the
-  full-information estimator), solved to convergence with scipy's sparse least squares. It uses
-  future data, so it is a lower bound for any causal estimator, not a competitor.
+  full-information estimator), solved to convergence by GTSAM's Levenberg-Marquardt
+  (``eval.gtsam_peers``). It uses future data, so it is a lower bound for any causal
+  estimator, not a competitor.
 
-Jacobians are CasADi's (``Models.h_jac_batch``). The BCD-MHE runs through ``eval.feed``.
-This module never imports rclpy.
+The EKF's Jacobians are CasADi's (``Models.h_jac_batch``); the BCD-MHE runs through
+``eval.feed``. This module never imports rclpy.
 
     python -m bcmhe_ros.eval.peers [--scenario circle] [--seeds 5]
     python -m bcmhe_ros.eval.peers --scaling 100 300 1000      # time per tick as the map grows
+    python -m bcmhe_ros.eval.peers --suite [--seeds 4] [--out runs/suite]   # eval.suite: the
+        hard scenario suite against GTSAM iSAM2 / batch LM and dead reckoning
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares
 
 from sim_ros import Simulator, load_scenario
 
@@ -31,6 +33,7 @@ from ..core.models import Models
 from ..core.settings import EstimatorSettings
 from .evaluation import settings_for_scenario
 from .feed import feed_ticks
+from .gtsam_peers import run_batch_lm
 
 
 class JointEkfSlam:
@@ -109,70 +112,19 @@ def run_joint_ekf(ticks, settings: EstimatorSettings):
     return ekf, np.array(poses), np.array(times)
 
 
-def full_information_smoother(ticks, settings: EstimatorSettings, init_poses=None):
-    """Batch least squares over every pose and landmark of a run (P_k,ba with N = k).
+def full_information_smoother(ticks, cfg, *, use_wheels: bool = False, init_poses=None,
+                              keep="observable"):
+    """The batch problem (P_k,ba with N = k) over every pose and landmark of a run, solved to
+    convergence by GTSAM's Levenberg-Marquardt (``gtsam_peers.run_batch_lm``: prior on z_0,
+    inertial links, bearings; wheel factors if ``use_wheels``).
 
-    Returns poses (K, 3) and {id: (2,)}. Started from inertial dead reckoning and each
-    landmark's first-bearing initialisation; pose 0 held at z_0 by a stiff prior.
+    ``cfg`` is the scenario (noise model, robot, sensor range). Started from inertial dead
+    reckoning (or ``init_poses``) and triangulated landmarks; landmarks that are practically
+    unobservable (judged from that start) are left out unless ``keep`` names the landmarks.
+    Returns poses (K, 3) and {id: (2,)}; raises ``gtsam_peers.PeerFailure`` if the solve fails.
     """
-    s = settings
-    models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
-    K = len(ticks)
-    u = np.array([t.inertial.delta for t in ticks[1:]])
-    obs_k = np.concatenate([np.full(t.bearings.ids.size, t.k) for t in ticks]).astype(int)
-    obs_id = np.concatenate([t.bearings.ids for t in ticks]).astype(int)
-    obs_y = np.concatenate([t.bearings.bearings for t in ticks])
-    ids = np.unique(obs_id)
-    col = {int(j): i for i, j in enumerate(ids)}
-    obs_j = np.array([col[int(j)] for j in obs_id])
-    J = ids.size
-    Z0 = np.vstack([np.asarray(s.initial_pose, float), np.asarray(s.initial_pose, float) + np.cumsum(u, 0)]) \
-        if init_poses is None else np.asarray(init_poses, float)
-    L0 = np.zeros((J, 2))
-    for j in range(J):
-        i = np.flatnonzero(obs_j == j)[0]
-        L0[j] = initialise_from_bearings(Z0[obs_k[i]], obs_y[i:i + 1], s.landmark_init_depth,
-                                         s.landmark_init_sigma_along, s.landmark_init_sigma_across)[0][0]
-    sR = np.linalg.cholesky(np.linalg.inv(s.R_vis)).T
-    sQ = np.linalg.cholesky(np.linalg.inv(s.Q_in)).T
-    s0 = np.linalg.cholesky(np.linalg.inv(np.diag(s.initial_pose_variance))).T
-    nz = 3 * K
-    z_init = np.asarray(s.initial_pose, float)
-
-    def unpack(x):
-        return x[:nz].reshape(K, 3), x[nz:].reshape(J, 2)
-
-    def residuals(x):
-        Z, L = unpack(x)
-        y, _, _ = models.h_jac_batch(Z[obs_k], L[obs_j])
-        return np.concatenate([s0 @ (Z[0] - z_init), ((Z[1:] - Z[:-1] - u) @ sQ.T).ravel(),
-                               ((obs_y - y) @ sR.T).ravel()])
-
-    def jacobian(x):
-        Z, L = unpack(x)
-        _, Hz, Hl = models.h_jac_batch(Z[obs_k], L[obs_j])
-        rows, cols, vals = [], [], []
-
-        def block(r0, c0, B):                       # B: (n, a, b) blocks at rows r0+a*i, cols c0
-            n, a, b = B.shape
-            rr = (r0[:, None, None] + np.arange(a)[None, :, None]).repeat(b, 2)
-            cc = (c0[:, None, None] + np.arange(b)[None, None, :]).repeat(a, 1)
-            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(B.ravel())
-
-        block(np.array([0]), np.array([0]), s0[None])
-        r = 3 + 3 * np.arange(K - 1)
-        block(r, 3 * np.arange(1, K), np.broadcast_to(sQ, (K - 1, 3, 3)))
-        block(r, 3 * np.arange(K - 1), np.broadcast_to(-sQ, (K - 1, 3, 3)))
-        rb = 3 * K + 2 * np.arange(obs_k.size)
-        block(rb, 3 * obs_k, -np.einsum("ab,nbc->nac", sR, Hz))
-        block(rb, nz + 2 * obs_j, -np.einsum("ab,nbc->nac", sR, Hl))
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(3 * K + 2 * obs_k.size, nz + 2 * J))
-
-    sol = least_squares(residuals, np.concatenate([Z0.ravel(), L0.ravel()]), jac=jacobian,
-                        method="trf", x_scale="jac", tr_solver="lsmr", max_nfev=100)
-    Z, L = unpack(sol.x)
-    return Z, {int(j): L[i] for i, j in enumerate(ids)}
+    r = run_batch_lm(ticks, cfg, use_wheels=use_wheels, init_poses=init_poses, keep=keep)
+    return r["poses"], r["landmarks"]
 
 
 def score(poses, landmarks, ticks, truth_landmarks, tail=0.1):
@@ -186,13 +138,13 @@ def score(poses, landmarks, ticks, truth_landmarks, tail=0.1):
 
 
 def compare(scenario: str, seed: int):
-    """{method: (scores, seconds)} for BCD-MHE (both profiles), joint EKF-SLAM and the smoother."""
+    """{method: (scores, seconds)} for BCD-MHE (three profiles), joint EKF-SLAM and the smoother."""
     cfg = load_scenario(scenario)
     sim = Simulator(cfg, seed=seed)
     ticks = sim.run()
     truth = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
     out = {}
-    for name in ("paper", "consistent"):
+    for name in ("anchored", "paper", "consistent"):
         poses, dt = [], 0.0
         for _, e in feed_ticks(ticks, settings_for_scenario(cfg, name)):
             poses.append(e.pose)
@@ -203,7 +155,7 @@ def compare(scenario: str, seed: int):
     ekf, poses, times = run_joint_ekf(ticks, settings)
     out["joint EKF-SLAM (full covariance)"] = (score(poses, ekf.landmarks(), ticks, truth), times.sum())
     t0 = time.perf_counter()
-    Z, L = full_information_smoother(ticks, settings)
+    Z, L = full_information_smoother(ticks, cfg)
     out["full-information smoother (offline bound)"] = (score(Z, L, ticks, truth), time.perf_counter() - t0)
     return out, len(ticks)
 
@@ -226,11 +178,18 @@ def scaling(counts, duration: float = 10.0, seed: int = 0):
 
 
 def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--suite" in argv:                   # the suite study has its own options (eval.suite)
+        from .suite import main as suite_main
+        return suite_main([a for a in argv if a != "--suite"], prog="peers --suite")
     parser = argparse.ArgumentParser(prog="peers", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenario", nargs="+", default=["circle", "straight", "snake"])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--scaling", type=int, nargs="*", default=None, metavar="J",
                         help="instead: per-tick time on circle maps of J landmarks (10 s runs)")
+    parser.add_argument("--suite", action="store_true",
+                        help="instead: the scenario-suite study (python -m bcmhe_ros.eval.suite "
+                             "--help for its options)")
     args = parser.parse_args(argv)
     if args.scaling:
         print("| landmarks J | seen per tick | in the map at the end | BCD-MHE 1 worker [ms] | "

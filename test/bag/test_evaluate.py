@@ -6,7 +6,7 @@ import pytest
 
 from bcmhe_ros.bag.evaluate import evaluate_bag
 from bcmhe_ros.bag.mcap_io import McapWriter
-from bcmhe_ros.core.algorithm import TickEstimate
+from bcmhe_ros.core.estimate import TickEstimate
 from bcmhe_ros.core.measurements import PoseTruth
 from bcmhe_ros.ros import conversions as conv
 from bcmhe_ros.ros import topics

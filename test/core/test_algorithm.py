@@ -1,4 +1,4 @@
-"""Algorithm 1 (BcdMhe) wired as the paper says: what each stage of a tick receives.
+"""Algorithm 1 (``Algorithm1``, method ``bcd``) wired as the paper says: what each stage of a tick receives.
 
 Spies wrap the stages of one estimator and record their inputs; every input is checked
 against the window records and the stages' own outputs, so a window one state short, a prior
@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bcmhe_ros.core.algorithm import BcdMhe
+from bcmhe_ros.core.algorithm import Algorithm1
+from bcmhe_ros.core.estimator import BcdMhe
 from bcmhe_ros.core.settings import EstimatorSettings, profile
 from bcmhe_ros.eval.evaluation import settings_for_scenario
 from sim_ros import Simulator, load_scenario
@@ -38,7 +39,7 @@ class Spy:
 def spied_run(settings, n_ticks=3 * N, seed=2):
     cfg = load_scenario('circle', {'duration': 10.0})
     ticks = Simulator(cfg, seed=seed).run()[:n_ticks]
-    est = BcdMhe(settings)
+    est = Algorithm1(settings)
     spies = {name: Spy(est.landmark_stage, 'solve') if name == 'landmarks' else
              Spy(est.state_stage, 'solve') if name == 'states' else Spy(est.arrival, name)
              for name in ('landmarks', 'states', 'predict', 'correct_landmarks',
@@ -63,7 +64,7 @@ def spied_run(settings, n_ticks=3 * N, seed=2):
 @pytest.fixture(scope='module')
 def paper_run():
     cfg = load_scenario('circle', {'duration': 10.0})
-    return spied_run(settings_for_scenario(cfg, horizon=N))
+    return spied_run(settings_for_scenario(cfg, 'paper', horizon=N))
 
 
 def test_moving_phase_window_has_n_plus_1_states_from_z_hat_k_minus_n(paper_run):
@@ -167,7 +168,7 @@ def test_tick_zero_keeps_the_known_pose():
 
 def test_more_sweeps_solve_the_landmarks_again_at_the_new_window():
     cfg = load_scenario('circle', {'duration': 10.0})
-    run = spied_run(settings_for_scenario(cfg, horizon=N, bcd_sweeps=3), n_ticks=N + 3)
+    run = spied_run(settings_for_scenario(cfg, 'paper', horizon=N, bcd_sweeps=3), n_ticks=N + 3)
     for k in range(N, N + 3):
         calls = run[k]['calls']
         assert len(calls['landmarks']) == 3 and len(calls['states']) == 3

@@ -15,7 +15,7 @@ import pytest
 
 HERE = Path(__file__).resolve().parent
 GOLDEN = HERE.parent / 'data' / 'golden.npz'
-RUNS = {'paper': dict(), 'consistent': dict()}
+RUNS = {'anchored': dict(), 'paper': dict(), 'consistent': dict()}
 SCENARIO, SEED, DURATION = 'circle', 5, 6.0
 TOLERANCE = dict(rtol=1e-12, atol=1e-12)
 

@@ -7,7 +7,7 @@ import random
 import numpy as np
 import pytest
 
-from bcmhe_ros.core.algorithm import BcdMhe
+from bcmhe_ros.core.estimator import BcdMhe
 from bcmhe_ros.eval.evaluation import settings_for_scenario
 from bcmhe_ros.core.measurements import BearingFrame, WheelSpeeds
 from bcmhe_ros.core.tick_assembler import TickAssembler

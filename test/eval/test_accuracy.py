@@ -1,4 +1,6 @@
-"""Algorithm 1 end to end on the simulator: accuracy against ground truth, determinism, SPD.
+"""The estimators end to end on the paper's scenarios: accuracy against ground truth,
+determinism, SPD. 'anchored' is the default (core.anchored_mhe); 'paper' and 'consistent' are
+the paper's Algorithm 1 (core.algorithm). The harder suite's bars are in test_suite_bars.py.
 
 Unit-level behaviour of BcdMhe (wiring, bad input, settings) is in test/core/test_algorithm.py.
 
@@ -21,7 +23,7 @@ def simulate(scenario, seed=0, **overrides):
     return cfg, sim.run(), truth
 
 
-@pytest.mark.parametrize("profile_name", ["paper", "consistent"])
+@pytest.mark.parametrize("profile_name", ["anchored", "paper", "consistent"])
 def test_noise_free_data_recovers_trajectory_and_map(profile_name):
     cfg, ticks, truth = simulate("circle", noise_scale=0.0, duration=40.0)
     r = run_ticks(ticks, truth, settings_for_scenario(cfg, profile_name))
@@ -37,12 +39,13 @@ def test_noise_free_data_recovers_trajectory_and_map(profile_name):
     assert s["landmarks_known"] == len(truth)
 
 
-NOISE_FREE_TOLERANCE = {"paper": 0.04, "consistent": 0.005}
+NOISE_FREE_TOLERANCE = {"anchored": 0.005, "paper": 0.04, "consistent": 0.005}
+"""anchored measured: max 2.6 mm, final 2.0 mm position / 2.7e-5 rad / 2.0 mm landmarks."""
 
 
 def test_noise_free_paper_profile_with_parallax_gate_is_tight():
     cfg, ticks, truth = simulate("circle", noise_scale=0.0, duration=40.0)
-    s = run_ticks(ticks, truth, settings_for_scenario(cfg, state_landmark_min_age=20)).summary()
+    s = run_ticks(ticks, truth, settings_for_scenario(cfg, "paper", state_landmark_min_age=20)).summary()
     assert s["final_position_error_m"] < 0.005 and s["final_landmark_error_m"] < 0.005, s
 
 
@@ -57,11 +60,12 @@ CIRCLE_SEEDS = (0, 1, 2)
 # Monte Carlo, 10 seeds (README): worst final position error 0.179 m (paper) / 0.115 m
 # (consistent); worst final mean landmark error 0.160 / 0.094 m; wheel dead reckoning ends
 # 0.675 m off on average. A broken arrival cost or subproblem gives errors of metres.
-POSITION_BOUND = {"paper": 0.3, "consistent": 0.2}
-LANDMARK_BOUND = {"paper": 0.3, "consistent": 0.15}
+# anchored, seeds 0-2: final position 4.3 / 9.1 / 6.0 mm, final landmark error 10 / 11 / 14 mm.
+POSITION_BOUND = {"anchored": 0.03, "paper": 0.3, "consistent": 0.2}
+LANDMARK_BOUND = {"anchored": 0.04, "paper": 0.3, "consistent": 0.15}
 
 
-@pytest.mark.parametrize("profile_name", ["paper", "consistent"])
+@pytest.mark.parametrize("profile_name", ["anchored", "paper", "consistent"])
 def test_circle_converges_well_below_wheel_dead_reckoning(profile_name):
     runs = circle_runs(profile_name)
     for s in runs:
@@ -83,9 +87,12 @@ def test_landmark_error_converges_from_its_initialisation():
     assert np.nanmax(late) < 0.3 * early, (early, np.nanmax(late))
 
 
-def test_consistent_profile_pose_covariance_is_consistent_and_paper_is_not():
-    """Mean NEES of the pose (3 dof) is of order 3 for 'consistent' and >> 3 for 'paper'."""
-    nees = {p: np.mean([s["mean_pose_nees"] for s in circle_runs(p)]) for p in ("paper", "consistent")}
+def test_pose_covariance_is_consistent_for_anchored_and_consistent_and_paper_is_not():
+    """Mean NEES of the pose (3 dof) is of order 3 for 'anchored' (seeds 0-2: 1.5 / 2.5 / 4.1)
+    and 'consistent', and >> 3 for 'paper'."""
+    nees = {p: np.mean([s["mean_pose_nees"] for s in circle_runs(p)])
+            for p in ("anchored", "paper", "consistent")}
+    assert all(1.0 < s["mean_pose_nees"] < 6.0 for s in circle_runs("anchored")), nees
     assert 0.5 < nees["consistent"] < 30.0, nees
     assert nees["paper"] > 100.0, nees
 
@@ -97,7 +104,8 @@ def test_snake_mean_state_error_below_straight():
     errs = {}
     for scenario in ("straight", "snake"):
         cfg = load_scenario(scenario)
-        errs[scenario] = np.mean([run_scenario(scenario, seed=seed, settings=settings_for_scenario(cfg))
+        errs[scenario] = np.mean([run_scenario(scenario, seed=seed,
+                                               settings=settings_for_scenario(cfg, "paper"))
                                   .summary()["mean_position_error_m"] for seed in range(SNAKE_SEEDS)])
     assert errs["snake"] < errs["straight"], errs
 
@@ -105,12 +113,14 @@ def test_snake_mean_state_error_below_straight():
 SNAKE_SEEDS = 6
 
 
-def test_results_are_bit_identical_for_any_worker_count_and_repeated_runs():
+@pytest.mark.parametrize("profile_name", ["anchored", "paper"])
+def test_results_are_bit_identical_for_any_worker_count_and_repeated_runs(profile_name):
     cfg, ticks, truth = simulate("circle", duration=15.0)
 
     def run(workers):
         out = []
-        run_ticks(ticks, truth, settings_for_scenario(cfg, workers=workers, chunk_size=4),
+        run_ticks(ticks, truth, settings_for_scenario(cfg, profile_name, workers=workers,
+                                                      chunk_size=4),
                   on_estimate=lambda t, e: out.append((e.pose, e.pose_covariance, e.landmarks,
                                                        e.landmark_covariances)))
         return out
@@ -141,7 +151,7 @@ def test_arrival_cost_covariances_stay_symmetric_positive_definite_over_a_long_r
 
 def test_smoothed_window_variant_changes_the_landmark_inputs_and_stays_accurate():
     cfg, ticks, truth = simulate("circle", seed=1, duration=30.0)
-    runs = {mode: run_ticks(ticks, truth, settings_for_scenario(cfg, window_states=mode))
+    runs = {mode: run_ticks(ticks, truth, settings_for_scenario(cfg, "paper", window_states=mode))
             for mode in ("filtered", "smoothed")}
     assert not np.array_equal(runs["filtered"].estimated_poses, runs["smoothed"].estimated_poses)
     for r in runs.values():

@@ -1,21 +1,33 @@
 """The peers we compare against are themselves correct: checked on short runs."""
+import functools
+
 import numpy as np
 import pytest
 
+import gtsam
+from gtsam.symbol_shorthand import L as Lsym
+from gtsam.symbol_shorthand import X
+
 from bcmhe_ros.eval.evaluation import settings_for_scenario
+from bcmhe_ros.eval.gtsam_peers import build_graph, dead_reckoning
 from bcmhe_ros.eval.peers import full_information_smoother, run_joint_ekf, score
 from sim_ros import Simulator, load_scenario
 
 
-def run(noise_scale):
+def simulate(noise_scale):
     cfg = load_scenario("circle", overrides={"duration": 20.0, "noise_scale": noise_scale})
     sim = Simulator(cfg, seed=3)
     ticks = sim.run()
     truth = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
-    settings = settings_for_scenario(cfg)
-    ekf, poses, _ = run_joint_ekf(ticks, settings)
+    return cfg, ticks, truth
+
+
+@functools.lru_cache(maxsize=None)
+def run(noise_scale):
+    cfg, ticks, truth = simulate(noise_scale)
+    ekf, poses, _ = run_joint_ekf(ticks, settings_for_scenario(cfg))
     ekf_score = score(poses, ekf.landmarks(), ticks, truth)
-    Z, L = full_information_smoother(ticks, settings)
+    Z, L = full_information_smoother(ticks, cfg)
     return ekf_score, score(Z, L, ticks, truth), ekf
 
 
@@ -31,6 +43,30 @@ def test_smoother_beats_the_filter_and_ekf_covariance_is_spd():
     assert smoother["mean_position_error_m"] < ekf["mean_position_error_m"], (smoother, ekf)
     assert smoother["final_landmark_error_m"] < 0.05, smoother  # 20 s: less than one loop
     assert np.linalg.eigvalsh(filt.P).min() > 0
+
+
+def test_smoother_is_converged_from_any_reasonable_start():
+    """The full-information smoother is solved to convergence (the scipy solver it replaced
+    stopped ~2 mm short): started from dead reckoning and from a start 3 cm / 0.03 rad off it,
+    on the same landmarks, it lands on the same solution to 0.1 mm (measured 2e-8 m), which is
+    a stationary point of the cost."""
+    cfg, ticks, truth = simulate(1.0)
+    Z, L = full_information_smoother(ticks, cfg)
+    start = dead_reckoning(ticks) + np.random.default_rng(2).normal(scale=0.03,
+                                                                    size=(len(ticks), 3))
+    start[0] = 0.0
+    Z2, L2 = full_information_smoother(ticks, cfg, init_poses=start, keep=set(L))
+    assert sorted(L) == sorted(L2) and len(L) > 30
+    assert np.abs(Z - Z2).max() < 1e-4
+    assert max(np.linalg.norm(L[j] - L2[j]) for j in L) < 1e-4
+    graph, obs, _ = build_graph(ticks, cfg, keep=set(L))
+    v = gtsam.Values()
+    for k, z in enumerate(Z):
+        v.insert(X(k), z)
+    for j in obs:
+        v.insert(Lsym(j), L[j])
+    gradient = graph.linearize(v).gradientAtZero()
+    assert max(np.abs(gradient.at(key)).max() for key in v.keys()) < 1e-3
 
 
 def test_scores_wrap_the_heading_error_across_pi():

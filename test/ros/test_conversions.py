@@ -12,7 +12,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from bcmhe_ros.ros import conversions as conv
-from bcmhe_ros.core.algorithm import TickEstimate
+from bcmhe_ros.core.estimate import TickEstimate
 from bcmhe_ros.core.measurements import BearingFrame, InertialDelta, PoseTruth, WheelSpeeds
 
 RNG = np.random.default_rng(7)

@@ -67,4 +67,6 @@ def test_ros_literals_round_trip():
                 expected = list(value) if isinstance(value, tuple) else value
                 assert back == expected and type(back) is type(expected), (f.name, value)
     assert ros_literal(1e-5) == '1.0e-05' and ros_literal(2.0) == '2.0'
-    assert changed_settings(profile('paper'), EstimatorSettings()) == {}
+    assert changed_settings(profile('anchored'), EstimatorSettings()) == {}
+    assert changed_settings(profile('paper'), EstimatorSettings()) == \
+        {'method': 'bcd', 'horizon': 10, 'motion_links': 'inertial'}

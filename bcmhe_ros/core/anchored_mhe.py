@@ -1,0 +1,477 @@
+"""The anchored block-coordinate MHE: the default estimator of bcmhe_ros.
+
+The paper's moving-horizon problem over the window of the last N+1 visual ticks, with three
+changes that each fix a failure we measured (README, "The method"; ``docs/design.md`` A1-A4):
+
+1. **Arrival cost in conditional form** (``core.conditional_prior``): the window-start pose
+   marginal and, per landmark, its distribution conditional on a window pose, instead of the
+   block-diagonal EKF whose pose/landmark independence double-counts every bearing.
+2. **The state subproblem (P_k,z) with each landmark subproblem (P_k,l,j) eliminated**: every
+   landmark's Gauss-Newton block is computed independently (in parallel, compiled:
+   ``core.window_landmarks``) and folded into the state subproblem through its 2x2 Schur
+   complement, so one sweep solves both blocks jointly (block-coordinate descent converges
+   slowly when poses and bearing-only landmarks are this strongly coupled); the landmarks
+   then follow by back-substitution, again one independent 2x2 solve each.
+3. **Motion links** from the inertial increments (``eq:inertial_meas_1``, as the paper), the
+   wheel odometry (z_{l+1} = f_dis(z_l, omega) + d with the G Q_odo G^T the paper's EKF
+   prediction propagates, ``eq:odo_meas``), or both (``motion_links``).
+
+Per tick k, from the window k0 = max(0, k-N) .. k:
+
+* new landmarks are initialised on their first ray (``core.landmark_init``) and anchored to
+  the pose they were first seen from;
+* Gauss-Newton (``window_iterations``, each step halved until the cost decreases) over the
+  window states and every landmark with a bearing in ticks k0+1..k (y_k0 is already in the
+  arrival cost; at k0 = 0 the pose is known and y_0 is in the window);
+* from the window's covariance: Pi_k (the newest pose's marginal), each window landmark's
+  marginal Pi_jj (the map) and its conditional given zeta_k, stored with tick k for the
+  arrival cost N ticks later.
+
+Every landmark with a bearing in the window is re-estimated (the window problem is joint).
+The estimator sees measurements only. This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .conditional_prior import Attachments, cross_covariance
+from .estimate import TickEstimate
+from .landmark_init import initialise_from_bearings
+from .landmark_map import LandmarkMap
+from .models import Models
+from .settings import EstimatorSettings
+from .window_landmarks import LandmarkBlocks
+
+COV_FLOOR = 1e-12
+"""Added to the wheel-link covariance (x I3): G Q_odo G^T is singular when the robot stands
+still (no lateral variance without motion), which would give the link infinite information."""
+CROSS_SHRINK = 0.95
+"""The random-walk cross-covariance of a re-entered landmark's drift and the window-start pose
+is shrunk by this factor: at full correlation their joint covariance is singular."""
+STEP_HALVINGS = 3
+"""A Gauss-Newton step that raises the window cost is halved up to this many times."""
+
+
+def _sym(P):
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _sqrt_info(cov):
+    """Upper factors S with S^T S = cov^-1 (stacks)."""
+    info = _sym(np.linalg.inv(cov))
+    return np.swapaxes(np.linalg.cholesky(info), -1, -2)
+
+
+@dataclass
+class WindowRecord:
+    """What tick k leaves for the windows after it."""
+
+    k: int
+    stamp_ns: int
+    z: np.ndarray                    # z_hat_k, the filtered estimate (the arrival-cost mean)
+    P: Optional[np.ndarray]          # Pi_k, its marginal covariance
+    u: Optional[np.ndarray]          # u_{k-1} (None at k = 0 or without inertial data)
+    W: Optional[np.ndarray]          # (m, 2) wheel speeds of [t_{k-1}, t_k) (None at k = 0)
+    rows: np.ndarray                 # map rows of the landmarks seen at k
+    Y: np.ndarray                    # (M, 2) their bearings
+    att_rows: np.ndarray = None      # landmarks conditional on zeta_k: rows (sorted),
+    att_l: np.ndarray = None         # means (n, 2), G (n, 2, 3), C (n, 2, 2)
+    att_G: np.ndarray = None
+    att_C: np.ndarray = None         # conditional covariance given zeta_k AND f_k
+    att_B: np.ndarray = None         # (n, 2, 3) loadings on f_k, the common factor of tick k
+
+
+class AnchoredMhe:
+    """The anchored MHE; same API as the paper's ``core.algorithm.Algorithm1``."""
+
+    def __init__(self, settings: Optional[EstimatorSettings] = None):
+        self.settings = s = settings or EstimatorSettings()
+        self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
+        self.N = s.horizon
+        self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions)
+        self.SV = _sqrt_info(s.R_vis)
+        self.Q_in_inv = np.linalg.inv(s.Q_in)
+        self.links = s.motion_links
+        self.window: deque = deque(maxlen=self.N + 1)
+        self.map = LandmarkMap()
+        self.attachments = Attachments()
+        self._birth_pose = np.zeros((0, 3))       # per row: the pose it was initialised from
+        self._birth_G = np.zeros((0, 2, 3))       # and d l / d zeta of that initialisation
+        self._warm: dict = {}                     # tick -> latest smoothed state (warm start)
+        self._last: Optional[TickEstimate] = None
+        self.k = -1
+
+    # -- public -------------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self.k >= 0
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.map)
+
+    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+        """Tick 0: the known pose z_0; y_0 initialises the first landmarks."""
+        if self.started:
+            raise RuntimeError("start called twice")
+        s = self.settings
+        t0 = time.perf_counter()
+        ids, Y = _checked_frame(ids, bearings)
+        z0 = np.asarray(s.initial_pose, float)
+        return self._tick(0, int(stamp_ns), z0, np.diag(s.initial_pose_variance), None, None,
+                          ids, Y, t0)
+
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+        """Visual tick k = previous + 1 (arguments as ``Algorithm1.step``); ``inertial`` may be
+        None when ``motion_links`` does not use it."""
+        if not self.started:
+            raise RuntimeError("step before start")
+        s = self.settings
+        W = np.asarray(wheel_speeds, float)
+        if W.shape != (s.m, 2):
+            raise ValueError(f"wheel_speeds must be ({s.m}, 2), got {W.shape}")
+        if not np.all(np.isfinite(W)):
+            raise ValueError("wheel_speeds contain non-finite values")
+        u = None
+        if inertial is not None:
+            u = np.asarray(inertial, float).reshape(-1)
+            if u.shape != (3,) or not np.all(np.isfinite(u)):
+                raise ValueError(f"inertial increment must be 3 finite numbers, got {inertial!r}")
+        if u is None and "inertial" in self.links and "wheels" not in self.links:
+            raise ValueError("motion_links 'inertial' needs the inertial increment")
+        t0 = time.perf_counter()
+        ids, Y = _checked_frame(ids, bearings)
+        prev = self.window[-1].z
+        z_plus = prev + u if (u is not None and "wheels" not in self.links) \
+            else self.models.f_dis_np(prev, W)
+        return self._tick(self.k + 1, int(stamp_ns), z_plus, None, u, W, ids, Y, t0)
+
+    def odometry_increment(self, wheel_speeds) -> np.ndarray:
+        """f_dis(z_hat_{k-1}, omega) - z_hat_{k-1} (a stand-in for a lost u_{k-1})."""
+        z = self.window[-1].z
+        return self.models.f_dis_np(z, np.asarray(wheel_speeds, float)) - z
+
+    def estimate(self) -> Optional[TickEstimate]:
+        return self._last
+
+    def close(self):
+        self.blocks.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- one tick -----------------------------------------------------------------------------
+    def _tick(self, k, stamp_ns, z_plus, P0, u, W, ids, Y, t0):
+        timing = {}
+        rows, new = self._admit_new_landmarks(k, z_plus, ids, Y)
+        rec = WindowRecord(k, stamp_ns, z_plus.copy(), P0, u, W, rows, Y)
+        self.window.append(rec)
+        win = list(self.window)
+        problem = self._window_problem(win)
+        timing["bookkeeping"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        Zx, Lx, lin = self._gauss_newton(win, problem)
+        timing["solve"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        self._conditionals(win, problem, Zx, Lx, lin)
+        for t, r in enumerate(win):
+            self._warm[r.k] = Zx[t]             # (a drift slot, if any, is Zx[len(win)])
+        self._warm.pop(win[0].k - 1, None)
+        timing["covariance"] = time.perf_counter() - t2
+        self.k = k
+        timing["total"] = time.perf_counter() - t0
+        lm = self.map
+        self._last = TickEstimate(
+            k=k, stamp_ns=stamp_ns, pose=rec.z.copy(), pose_covariance=rec.P.copy(),
+            landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
+            landmark_covariances=lm.covariances.copy(), seen_ids=ids.copy(),
+            new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing)
+        return self._last
+
+    def _admit_new_landmarks(self, k, z_plus, ids, Y):
+        """Rows of the frame; a landmark seen for the first time is initialised on its ray
+        from z^+_k and anchored to that pose (its prior until it leaves the window start)."""
+        s = self.settings
+        rows, new = self.map.admit(ids, k)
+        n = len(self.map)
+        self.attachments.grow(n)
+        if n > self._birth_pose.shape[0]:
+            cap = max(16, 2 * self._birth_pose.shape[0], n)
+            bp, bg = np.zeros((cap, 3)), np.zeros((cap, 2, 3))
+            bp[:self._birth_pose.shape[0]] = self._birth_pose
+            bg[:self._birth_G.shape[0]] = self._birth_G
+            self._birth_pose, self._birth_G = bp, bg
+        if new:
+            lm, Pm = initialise_from_bearings(z_plus, Y[new], s.landmark_init_depth,
+                                              s.landmark_init_sigma_along,
+                                              s.landmark_init_sigma_across)
+            r = rows[new]
+            self.map.initialise(r, lm, Pm)
+            d = lm - z_plus[:2]
+            self._birth_pose[r] = z_plus
+            self._birth_G[r] = 0.0
+            self._birth_G[r, 0, 0] = self._birth_G[r, 1, 1] = 1.0
+            self._birth_G[r, 0, 2], self._birth_G[r, 1, 2] = -d[:, 1], d[:, 0]
+        return rows, new
+
+    def _window_problem(self, win):
+        """The window's landmarks, their bearings and their arrival-cost priors."""
+        s = self.settings
+        w, k0 = len(win), win[0].k
+        first = 0 if k0 == 0 else 1                      # y_k0 is in the arrival cost
+        t_of = np.concatenate([np.full(r.rows.size, t, dtype=np.int64)
+                               for t, r in enumerate(win) if t >= first] or [np.zeros(0, int)])
+        obs_rows = np.concatenate([r.rows for r in win[first:]] or [np.zeros(0, np.int64)])
+        obs_Y = np.concatenate([r.Y for r in win[first:]] or [np.zeros((0, 2))])
+        rows = np.unique(obs_rows)
+        L = rows.size
+        col = np.searchsorted(rows, obs_rows)
+        Yw, Aw = np.zeros((L, w, 2)), np.zeros((L, w))
+        Yw[col, t_of], Aw[col, t_of] = obs_Y, 1.0
+        # priors: anchor slot a, l0, G, C, z_a; loadings B on the common factor f
+        a = np.zeros(L, dtype=np.int64)
+        l0 = np.zeros((L, 2))
+        G = np.zeros((L, 2, 3))
+        C = np.zeros((L, 2, 2))
+        za = np.zeros((L, 3))
+        B = np.zeros((L, 2, 3))
+        attached = np.zeros(L, dtype=bool)
+        start = win[0]
+        if start.att_rows is not None and start.att_rows.size and L:
+            pos = np.searchsorted(start.att_rows, rows)
+            pos = np.minimum(pos, start.att_rows.size - 1)
+            hit = start.att_rows[pos] == rows
+            l0[hit], G[hit], C[hit] = start.att_l[pos[hit]], start.att_G[pos[hit]], \
+                start.att_C[pos[hit]]
+            B[hit] = start.att_B[pos[hit]]
+            za[hit] = start.z
+            attached = hit
+        factor = bool(attached.any())
+        slot_f = w if factor else None
+        slot_d = w + factor                                # the drift's column, if any
+        born = self.map.born[rows]
+        young = ~attached & (born > k0)                    # anchored to the pose first seen from
+        a[young] = born[young] - k0
+        l0[young] = self.map.initial_means[rows[young]]
+        C[young] = self.map.initial_covariances[rows[young]]
+        G[young] = self._birth_G[rows[young]]
+        za[young] = self._birth_pose[rows[young]]
+        old = ~attached & ~young
+        drift = None
+        if old.any():
+            prior = self.attachments.before(rows[old], k0)
+            none = prior["tick"] < 0                       # never conditioned before k0
+            idx = np.flatnonzero(old)
+            if (~none).any():
+                # l = l_a + G_a (zeta_a - z_hat_a) + e; delta = zeta_a - z_hat_a is shared
+                keep = idx[~none]
+                l0[keep], G[keep], za[keep], a[keep] = prior["l"][~none], prior["G"][~none], \
+                    0.0, slot_d
+                C[keep] = s.reentry_inflation * prior["C"][~none]
+                P_d = _sym(prior["P"][~none].mean(axis=0))
+                drift = dict(mean=np.zeros(3), P=P_d,
+                             X=CROSS_SHRINK * cross_covariance(P_d, start.P))
+            if none.any():
+                r = rows[old][none]
+                ii = idx[none]
+                walk = (k0 - self.map.born[r])[:, None, None] * s.Q_in
+                Gb = self._birth_G[r]
+                l0[ii], G[ii], za[ii] = self.map.initial_means[r], Gb, start.z
+                C[ii] = self.map.initial_covariances[r] + Gb @ walk @ np.swapaxes(Gb, 1, 2)
+        wd = w + factor + (drift is not None)
+        Yw = np.concatenate([Yw, np.zeros((L, wd - w, 2))], axis=1)
+        Aw = np.concatenate([Aw, np.zeros((L, wd - w))], axis=1)
+        E, Fw = np.zeros((L, wd)), np.zeros((L, wd))
+        E[np.arange(L), a] = 1.0
+        Fw[:, slot_f if factor else 0] = 1.0               # B = 0 where there is no factor
+        SC = _sqrt_info(_sym(C))
+        # the prior of an attached landmark ties zeta_0 and f together: their Hessian block
+        # sum_j G_j^T C_j^-1 B_j is added outside the landmark blocks
+        Ci = np.swapaxes(SC, 1, 2) @ SC
+        cross = [(0, slot_f, np.einsum("lai,lab,lbj->ij", G[attached], Ci[attached],
+                                       B[attached]))] if factor else []
+        return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, cross=cross,
+                    drift=drift, F=Fw, B=B, factor=slot_f,
+                    eta=slot_d if drift is not None else None)
+
+    # -- the window problem -------------------------------------------------------------------
+    def _motion(self, win, Z, drift=None, eta=None, factor=None):
+        """Pose prior at the window start (jointly with the shared drift eta of re-entered
+        landmarks, if any) and the motion links: H, g, cost over Z = (window states, eta)."""
+        s = self.settings
+        w = len(win)
+        nz = Z.shape[0]
+        H, g = np.zeros((3 * nz, 3 * nz)), np.zeros(3 * nz)
+        start = win[0]
+        if drift is None:
+            I0 = np.linalg.inv(start.P)
+            e0 = Z[0] - start.z
+            H[:3, :3] += I0
+            g[:3] += I0 @ e0
+        else:
+            J = np.block([[start.P, drift["X"].T], [drift["X"], drift["P"]]])
+            I0 = _sym(np.linalg.inv(_sym(J)))
+            e0 = np.concatenate([Z[0] - start.z, Z[eta] - drift["mean"]])
+            sl = np.r_[0:3, 3 * eta:3 * eta + 3]
+            H[np.ix_(sl, sl)] += I0
+            g[sl] += I0 @ e0
+        cost = float(e0 @ I0 @ e0)
+        if factor is not None:                             # f ~ N(0, I), independent
+            f = Z[factor]
+            H[3 * factor:3 * factor + 3, 3 * factor:3 * factor + 3] += np.eye(3)
+            g[3 * factor:3 * factor + 3] += f
+            cost += float(f @ f)
+        if w == 1:
+            return H, g, cost
+        blocks = []
+        if "inertial" in self.links:
+            U = np.array([r.u if r.u is not None else np.full(3, np.nan) for r in win[1:]])
+            have = np.all(np.isfinite(U), axis=1)
+            d = Z[1:w] - Z[:w - 1] - np.where(have[:, None], U, 0.0)
+            info = np.where(have[:, None, None], self.Q_in_inv, 0.0)
+            blocks.append((d, np.broadcast_to(np.eye(3), (w - 1, 3, 3)), info))
+        if "wheels" in self.links:
+            Ws = np.stack([r.W for r in win[1:]])
+            zm, F, Sig = self.models.wheel_links(Z[:w - 1], Ws, s.Q_odo)
+            info = _sym(np.linalg.inv(Sig + COV_FLOOR * np.eye(3)))
+            blocks.append((Z[1:w] - zm, F, info))
+        H4 = H.reshape(nz, 3, nz, 3)
+        lo, hi = np.arange(w - 1), np.arange(1, w)
+        for d, F, info in blocks:
+            # residual d_l = zeta_{l+1} - f(zeta_l): d/d zeta_{l+1} = I, d/d zeta_l = -F
+            Id = np.einsum("lij,lj->li", info, d)
+            cost += float(np.einsum("li,li->", d, Id))
+            FtI = np.swapaxes(F, 1, 2) @ info
+            H4[hi, :, hi, :] += info
+            H4[lo, :, lo, :] += FtI @ F
+            H4[lo, :, hi, :] -= FtI
+            H4[hi, :, lo, :] -= np.swapaxes(FtI, 1, 2)
+            g[3:3 * w] += Id.reshape(-1)
+            g[:3 * w - 3] -= np.einsum("lij,lj->li", FtI, d).reshape(-1)
+        return H, g, cost
+
+    def _linearise(self, win, problem, Z, L):
+        p = problem
+        Hll, gl, Hzl, Hzz, gz, lcost = self.blocks.evaluate(
+            L, Z, p["Y"], p["A"], p["E"], p["l0"], p["G"], p["SC"], p["za"], self.SV, p["F"],
+            p["B"])
+        H, g, mcost = self._motion(win, Z, problem["drift"], problem["eta"], problem["factor"])
+        w = Z.shape[0]
+        for t in range(w):
+            H[3 * t:3 * t + 3, 3 * t:3 * t + 3] += Hzz[t]
+        for i, j, Hij in p["cross"]:    # attached priors couple zeta_0 and f
+            H[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Hij
+            H[3 * j:3 * j + 3, 3 * i:3 * i + 3] += Hij.T
+        return dict(Hll=Hll, gl=gl, Hzl=Hzl, H=H, g=g + gz, cost=lcost + mcost)
+
+    def _gauss_newton(self, win, problem):
+        """Gauss-Newton over (window states, window landmarks), landmarks eliminated by their
+        Schur complements; returns the solution and the linearisation at it."""
+        s = self.settings
+        extra = (problem["factor"] is not None) + (problem["drift"] is not None)
+        Z = np.stack([self._warm.get(r.k, r.z) for r in win[:-1]] + [win[-1].z]
+                     + [np.zeros(3)] * extra)
+        if problem["drift"] is not None:
+            Z[problem["eta"]] = problem["drift"]["mean"]
+        L = self.map.means[problem["rows"]].copy()
+        lin = self._linearise(win, problem, Z, L)
+        for _ in range(s.window_iterations):
+            dz, dl = self._step(lin)
+            big = np.linalg.norm(dl, axis=1) > s.max_landmark_step
+            if big.any():
+                dl[big] *= (s.max_landmark_step / np.linalg.norm(dl[big], axis=1))[:, None]
+            alpha, accepted = 1.0, False
+            for _ in range(STEP_HALVINGS + 1):
+                Zc, Lc = Z + alpha * dz, L + alpha * dl
+                cand = self._linearise(win, problem, Zc, Lc)
+                if cand["cost"] <= lin["cost"]:
+                    Z, L, lin, accepted = Zc, Lc, cand, True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                break
+        return Z, L, lin
+
+    @staticmethod
+    def _step(lin):
+        """The Gauss-Newton step with the landmarks eliminated (reduced state system)."""
+        M = np.linalg.inv(lin["Hll"])                        # (L,2,2)
+        K = lin["Hzl"] @ M                                   # (L,3w,2)
+        n = lin["H"].shape[0]
+        Kc = np.swapaxes(K, 0, 1).reshape(n, -1)             # (3w, 2L)
+        Bc = np.swapaxes(lin["Hzl"], 0, 1).reshape(n, -1)
+        S = lin["H"] - Kc @ Bc.T
+        rhs = lin["g"] - Kc @ lin["gl"].reshape(-1)
+        dz = -np.linalg.solve(_sym(S), rhs)
+        dl = -np.einsum("lij,lj->li", M, lin["gl"] + np.einsum("lai,a->li", lin["Hzl"], dz))
+        lin["S"], lin["M"] = S, M
+        return dz.reshape(-1, 3), dl
+
+    def _conditionals(self, win, problem, Z, L, lin):
+        """Pi_k, the landmark marginals (the map) and the conditionals given zeta_k kept with
+        tick k, from the window covariance at the solution."""
+        s = self.settings
+        if "S" not in lin:
+            self._step(lin)
+        S, M, Hzl = lin["S"], lin["M"], lin["Hzl"]
+        w = len(win)
+        kk = np.arange(3 * w - 3, 3 * w)                     # the newest pose
+        Spp = _sym(np.linalg.inv(_sym(S)))
+        Pk = Spp[np.ix_(kk, kk)].copy()
+        rec = win[-1]
+        if rec.k > 0:
+            rec.z, rec.P = Z[w - 1].copy(), _sym(Pk)
+        # at k = 0 the known pose and its variance stand: y_0 only initialises landmarks
+        # anchored to z_0, which carry no information on it (the solve returns z_0 up to
+        # rounding, ~1e-22)
+        rows = problem["rows"]
+        if rows.size == 0:
+            rec.att_rows = rows
+            return
+        Pk_inv = np.linalg.inv(Pk)
+        T = np.swapaxes(Hzl, 1, 2) @ Spp                     # (L,2,n)
+        S_lk = -M @ T[:, :, kk]                              # Cov(l_j, zeta_k)
+        S_ll = _sym(M + M @ (T @ Hzl) @ M)                   # marginals
+        G = S_lk @ Pk_inv
+        # Cov(L | zeta_k) = blockdiag(M) + K Sc K^T, K_j = M_j H_lz,j, Sc the states'
+        # covariance given zeta_k: what the landmarks share through the other states. Its 3
+        # strongest directions become the loadings B on the common factor f_k; the rest of
+        # it stays in each landmark's own covariance.
+        Sc = Spp - Spp[:, kk] @ Pk_inv @ Spp[kk, :]
+        w_, V_ = np.linalg.eigh(_sym(Sc))
+        half = V_ * np.sqrt(np.maximum(w_, 0.0))             # Sc = half half^T
+        A = (M @ np.swapaxes(Hzl, 1, 2)) @ half              # (L,2,n)
+        _, _, Vt = np.linalg.svd(A.reshape(-1, A.shape[2]), full_matrices=False)
+        V3 = Vt[:3].T                                        # (n,3)
+        B = A @ V3                                           # (L,2,3)
+        R = A - B @ V3.T
+        D = _sym(M + R @ np.swapaxes(R, 1, 2))
+        self.map.means[rows] = L
+        self.map.covariances[rows] = S_ll
+        beta = s.conditional_inflation
+        rec.att_rows, rec.att_l, rec.att_G = rows, L.copy(), G
+        rec.att_C, rec.att_B = _sym(beta * D), np.sqrt(beta) * B
+        # a later re-entry uses l_j | zeta_k with f_k marginalised: C + B B^T
+        self.attachments.record(rows, rec.k, L, G, _sym(beta * (D + B @ np.swapaxes(B, 1, 2))),
+                                rec.P)
+
+
+def _checked_frame(ids, bearings):
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    Y = np.asarray(bearings, float).reshape(-1, 2)
+    if Y.shape[0] != ids.shape[0]:
+        raise ValueError(f"{ids.shape[0]} ids but {Y.shape[0]} bearings")
+    if np.unique(ids).size != ids.size:
+        raise ValueError("duplicate landmark ids in one bearing frame")
+    norms = np.linalg.norm(Y, axis=1) if Y.size else np.zeros(0)
+    if not np.all(np.isfinite(Y)) or np.any(norms < 1e-9):
+        raise ValueError("bearings must be finite, non-zero vectors")
+    return ids, Y

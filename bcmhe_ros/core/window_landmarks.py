@@ -1,0 +1,151 @@
+"""The landmark subproblems of the anchored window, linearised, and their parallel evaluation.
+
+In the anchored MHE (``core.anchored_mhe``) landmark j enters the window problem with
+
+    ||S_C (l_j - l0_j - G_j (zeta_a - z_hat_a) - B_j f)||^2 + sum_t a_t ||S_V (y_t - h(zeta_t, l_j))||^2
+
+(its arrival cost, conditional on the window pose zeta_a it is anchored to and on a shared
+3-vector f, the common factor of the landmarks' errors; and its bearings ``eq:bearing`` in the
+window). f is one more column of the state matrix Z (``core.conditional_prior``); so is the
+drift delta of a re-entered landmark's old anchor pose, which takes the place of zeta_a. For fixed window states this is the landmark subproblem
+(P_k,l,j); it couples landmark j to the states only through its own terms, so each landmark is
+linearised independently. ``build_landmark_block`` returns its Gauss-Newton pieces (every
+derivative from CasADi's AD): H_ll (2x2), g_l (2), H_zl (3W x 2), and its contribution to the
+state subproblem's block-diagonal H_zz and gradient g_z, plus its cost.
+
+``LandmarkBlocks`` evaluates them for all the window's landmarks in compiled chunks of a fixed
+size called through ctypes (the GIL is released, so worker threads run in parallel). The
+per-chunk sums of the H_zz blocks, g_z and cost are added in chunk order, so the result is
+bit-identical whatever the number of workers.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import casadi as ca
+import numpy as np
+
+from .casadi_eval import NativeFunction
+from .models import bearing
+
+CHUNK = 16
+"""Landmarks per compiled call (fixed: the reduction order must not depend on the workers)."""
+PARALLEL_MIN_CHUNKS = 8
+"""Below this many chunks one thread does them all (handing off costs more than it saves)."""
+
+
+def build_landmark_block(W: int) -> ca.Function:
+    """Gauss-Newton terms of one landmark over a window of W states (see module doc).
+
+    Inputs: l (2), Z (3xW), Y (2xW), A (1xW) association, E (1xW) one-hot anchor, l0 (2),
+    G (2x3), S_C (2x2) with S_C^T S_C = C^-1, z_a (3) the anchor's linearisation value,
+    S_V (2x2) with S_V^T S_V = R_vis^-1, F (1xW) one-hot column of the common factor f,
+    B (2x3) the landmark's loadings on it.
+    Outputs: H_ll, g_l, H_zl (3W x 2), H_zz (3 x 3W: the W diagonal 3x3 blocks side by side),
+    g_z (3W), cost.
+    """
+    l = ca.SX.sym("l", 2)
+    Z = ca.SX.sym("Z", 3, W)
+    Y = ca.SX.sym("Y", 2, W)
+    A = ca.SX.sym("A", 1, W)
+    E = ca.SX.sym("E", 1, W)
+    l0 = ca.SX.sym("l0", 2)
+    G = ca.SX.sym("G", 2, 3)
+    SC = ca.SX.sym("S_C", 2, 2)
+    za = ca.SX.sym("z_a", 3)
+    SV = ca.SX.sym("S_V", 2, 2)
+    F = ca.SX.sym("F", 1, W)
+    B = ca.SX.sym("B", 2, 3)
+    zeta_a = Z @ E.T
+    residuals = [SC @ (l - l0 - G @ (zeta_a - za) - B @ (Z @ F.T))]
+    for t in range(W):
+        # if_else keeps an unseen slot (padding: a state may coincide with l) out exactly
+        residuals.append(ca.if_else(A[0, t] > 0.5, SV @ (Y[:, t] - bearing(Z[:, t], l)),
+                                    ca.SX.zeros(2, 1)))
+    r = ca.vertcat(*residuals)
+    z = ca.vec(Z)
+    J_l, J_z = ca.jacobian(r, l), ca.jacobian(r, z)
+    H_zz = ca.horzcat(*[J_z[:, 3 * t:3 * t + 3].T @ J_z[:, 3 * t:3 * t + 3] for t in range(W)])
+    outs = [J_l.T @ J_l, J_l.T @ r, J_z.T @ J_l, H_zz, J_z.T @ r, r.T @ r]
+    return ca.Function("landmark_block", [l, Z, Y, A, E, l0, G, SC, za, SV, F, B],
+                       [ca.densify(o) for o in outs],
+                       ["l", "Z", "Y", "A", "E", "l0", "G", "S_C", "z_a", "S_V", "F", "B"],
+                       ["H_ll", "g_l", "H_zl", "H_zz", "g_z", "cost"])
+
+
+class LandmarkBlocks:
+    """Evaluates ``build_landmark_block`` for L landmarks over a window of up to W_max states.
+
+    A shorter window is padded with unseen slots (exact zeros) at copies of the last state.
+    """
+
+    def __init__(self, W_max: int, workers: int = 1, compile_functions: bool = True):
+        self.W = int(W_max)
+        single = build_landmark_block(self.W)
+        # Z (input 1) and S_V (input 9) are shared by the chunk; H_zz, g_z, cost are summed.
+        mapped = single.map(f"landmark_block_chunk_{CHUNK}", "serial", CHUNK, [1, 9], [3, 4, 5])
+        self._chunk, = NativeFunction.many([mapped], compile_functions)
+        self.workers = int(workers)
+        self._pool = ThreadPoolExecutor(max_workers=self.workers,
+                                        thread_name_prefix="bcmhe_window") \
+            if self.workers > 1 else None
+
+    def evaluate(self, Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B):
+        """Lx (L,2), Z (w,3) window states (w <= W_max), Y (L,w,2), A (L,w), E (L,w), l0 (L,2),
+        G (L,2,3), SC (L,2,2), za (L,3), SV (2,2), F (L,w), B (L,2,3).
+
+        Returns H_ll (L,2,2), g_l (L,2), H_zl (L,3w,2), H_zz (w,3,3) and g_z (3w) summed over
+        the landmarks, and the summed cost."""
+        L, w, W = Lx.shape[0], Z.shape[0], self.W
+        n_chunks = max(1, -(-L // CHUNK))
+        Lp = n_chunks * CHUNK
+        # Landmark-major C-order inputs: each chunk is a row slice whose memory is the
+        # column-major layout of the mapped CasADi inputs (as in core.landmark_subproblem).
+        LX, YY, AA, EE = (np.zeros((Lp, 2)), np.zeros((Lp, W, 2)), np.zeros((Lp, W)),
+                          np.zeros((Lp, W)))
+        L0, GG, SCC, ZA = (np.zeros((Lp, 2)), np.zeros((Lp, 3, 2)), np.zeros((Lp, 2, 2)),
+                           np.zeros((Lp, 3)))
+        FF, BB = np.zeros((Lp, W)), np.zeros((Lp, 3, 2))
+        LX[:, 0] = L0[:, 0] = 1.0        # padding rows: a zero-cost prior on a point, unseen
+        SCC[:] = np.eye(2)
+        EE[:, 0] = FF[:, 0] = 1.0
+        LX[:L], YY[:L, :w], AA[:L, :w], EE[:L, :w] = Lx, Y, A, E
+        L0[:L], GG[:L], SCC[:L], ZA[:L] = l0, np.swapaxes(G, 1, 2), np.swapaxes(SC, 1, 2), za
+        FF[:L, :w], BB[:L] = F, np.swapaxes(B, 1, 2)
+        Zp = np.empty((W, 3))
+        Zp[:w], Zp[w:] = Z, Z[-1]
+        Zc = np.ascontiguousarray(Zp)                    # (W, 3) = column-major 3 x W
+        Sv = np.ascontiguousarray(np.asarray(SV, float).T)
+        H_ll, g_l = np.empty((Lp, 2, 2)), np.empty((Lp, 2))
+        H_zl = np.empty((Lp, 2, 3 * W))                  # column-major 3W x 2 per landmark
+        H_zz = np.empty((n_chunks, 3 * W, 3))            # column-major 3 x 3W per chunk
+        g_z, cost = np.empty((n_chunks, 3 * W)), np.empty((n_chunks, 1))
+
+        def run(chunks):
+            for c in chunks:
+                a, b = c * CHUNK, (c + 1) * CHUNK
+                self._chunk.call_into(
+                    [LX[a:b], Zc, YY[a:b], AA[a:b], EE[a:b], L0[a:b], GG[a:b], SCC[a:b],
+                     ZA[a:b], Sv, FF[a:b], BB[a:b]],
+                    [H_ll[a:b], g_l[a:b], H_zl[a:b], H_zz[c], g_z[c], cost[c]])
+
+        if self._pool is None or n_chunks < PARALLEL_MIN_CHUNKS:
+            run(range(n_chunks))
+        else:
+            share = -(-n_chunks // self.workers)
+            list(self._pool.map(run, [range(s, min(s + share, n_chunks))
+                                      for s in range(0, n_chunks, share)]))
+        Hzz, gz, total = H_zz[0].copy(), g_z[0].copy(), float(cost[0, 0])
+        for c in range(1, n_chunks):                     # chunk order, whatever the workers
+            Hzz += H_zz[c]
+            gz += g_z[c]
+            total += float(cost[c, 0])
+        # H_zz: column-major 3 x 3W = C-order (3W, 3): block t is rows 3t..3t+2, transposed
+        Hzz = Hzz[:3 * w].reshape(w, 3, 3).transpose(0, 2, 1)
+        return (np.swapaxes(H_ll[:L], 1, 2), g_l[:L], np.swapaxes(H_zl[:L, :, :3 * w], 1, 2),
+                Hzz, gz[:3 * w], total)
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None

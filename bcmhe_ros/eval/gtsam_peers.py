@@ -1,0 +1,552 @@
+"""GTSAM peers of the BCD-MHE on exactly the simulator's measurements (the paper's section II).
+
+The factor graph is the paper's least-squares problem, nothing more:
+
+* prior on z_0: e = z_0 - z0, isotropic sigma ``PRIOR_SIGMA`` (the known initial pose defines
+  the map frame);
+* inertial, ``eq:inertial_meas_1``: e = z_{k+1} - z_k - u_k, covariance Q_in (a map-frame
+  increment of all three components, the MHE's link zeta_{l+1} = zeta_l + u_l + d_l);
+* wheels (optional), ``eq:odo_meas``: e = z_{k+1} - f_dis(z_k, W_k), W_k the m wheel-speed
+  samples of the period, covariance Sigma_k = the EKF prediction of ``Models.predict_np`` from
+  P = 0 (sum of F.. G_i Q_odo G_i^T F..^T over the m sub-steps) at the estimate of z_k when
+  the factor is created, plus ``WHEEL_COV_FLOOR`` I;
+* bearings, ``eq:bearing``: e = y - h(z_k, l_j), h = R(-theta)(l - x)/||l - x||, on the
+  2-vector with R_vis; the bearings of one tick on already mapped landmarks are stacked into
+  one factor (block-diagonal noise: the same cost as one factor per bearing, one Python call
+  per tick).
+
+Variables: X(k) is z_k as a plain gtsam vector in R^3 (theta unwrapped, as in the estimator):
+the inertial factor is additive in the map frame, so Pose2 would only change the retraction
+and wrap theta. L(j) is l_j as a Point2. Every factor is a ``gtsam.CustomFactor`` with exact
+analytic Jacobians (the wheel factor's d f_dis / d z from CasADi's AD of ``Models.f_dis``);
+``test/eval/test_gtsam_peers.py`` checks them against numerical differentiation.
+
+* ``run_isam2`` — causal: one ``ISAM2.update`` per visual tick, the estimate of z_k read right
+  after the update of tick k (its wall time recorded). A landmark is held back, its bearings
+  buffered, until a ``Gate`` passes (parallax between its first and latest ray, spread and
+  reprojection chi2 of its triangulation from the current pose estimates, depth, range);
+  without the gate iSAM2 linearises bearing-only landmarks at a guessed depth and fails or
+  drifts. Optionally the marginal covariance of z_k every n-th tick (for the NEES).
+* ``run_batch_lm`` — offline: Levenberg-Marquardt over the whole run (uses future data, so it
+  bounds every causal estimator), started from inertial dead reckoning and triangulated
+  landmarks; landmarks that are practically unobservable are left out.
+
+Only this module (and what calls it) needs ``gtsam``; the rest of the package does not.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import casadi as ca
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from scipy.stats import chi2 as _chi2
+
+from ..core.models import Models
+
+PRIOR_SIGMA = 1e-3
+"""Std-dev of the prior on z_0 [m, m, rad]: tight, the initial pose is known."""
+WHEEL_COV_FLOOR = 1e-9
+"""Added to Sigma_k (x I3). G Q_odo G^T through the m sub-steps is rank-deficient when the
+robot barely moves (the lateral direction gets variance only through the heading noise times
+the speed), which would make the factor's information matrix blow up. 1e-9 (std 3e-5 per
+0.1 s tick) is far below every real noise (Q_in std 3e-3)."""
+
+
+# --- measurement model: values and analytic Jacobians ------------------------------------------
+def bearing_single(z, l):
+    """h(z, l) (2,), dh/dz (2,3), dh/dl (2,2) of ``eq:bearing`` for one pose and landmark."""
+    dx, dy = l[0] - z[0], l[1] - z[1]
+    r = math.sqrt(dx * dx + dy * dy)
+    ux, uy = dx / r, dy / r
+    c, s = math.cos(z[2]), math.sin(z[2])
+    y0, y1 = c * ux + s * uy, -s * ux + c * uy
+    # du/dl = (I - u u^T) / r ; dy/dl = R(-theta) du/dl ; dy/dx = -dy/dl ; dy/dtheta = (y1, -y0)
+    p00, p01, p11 = (1.0 - ux * ux) / r, -ux * uy / r, (1.0 - uy * uy) / r
+    h00, h01 = c * p00 + s * p01, c * p01 + s * p11
+    h10, h11 = -s * p00 + c * p01, -s * p01 + c * p11
+    return (np.array([y0, y1]), np.array([[-h00, -h01, y1], [-h10, -h11, -y0]]),
+            np.array([[h00, h01], [h10, h11]]))
+
+
+def bearing_batch(Z, Lm):
+    """Vectorised ``bearing_single``: Z (n,3) or (3,), Lm (n,2) -> (n,2), (n,2,3), (n,2,2)."""
+    Lm = np.asarray(Lm, float).reshape(-1, 2)
+    Z = np.broadcast_to(np.asarray(Z, float), (Lm.shape[0], 3))
+    d = Lm - Z[:, :2]
+    r = np.linalg.norm(d, axis=1)
+    u = d / r[:, None]
+    c, s = np.cos(Z[:, 2]), np.sin(Z[:, 2])
+    Rm = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)      # R(-theta) (n,2,2)
+    y = np.einsum("nab,nb->na", Rm, u)
+    P = (np.eye(2)[None] - u[:, :, None] * u[:, None, :]) / r[:, None, None]
+    Hl = Rm @ P
+    Hz = np.concatenate([-Hl, np.stack([y[:, 1], -y[:, 0]], 1)[:, :, None]], axis=2)
+    return y, Hz, Hl
+
+
+class WheelModel:
+    """f_dis (m RK4 sub-steps, wheel speeds held, ``eq:odo_meas``) with d f_dis / d z, and the
+    wheel factor's covariance Sigma_k (``Models.predict_np`` from P = 0, plus the floor)."""
+
+    def __init__(self, cfg):
+        self.models = Models(cfg.robot, cfg.dt_odo, cfg.m)
+        z = ca.SX.sym("z", 3)
+        W = ca.SX.sym("W", 2, cfg.m)
+        zm = self.models.f_dis(z, W)
+        self._fj = ca.Function("f_dis_jac", [z, W], [zm, ca.jacobian(zm, z)])
+        self.Q_odo = np.asarray(cfg.Q_odo, float)
+
+    def f_and_jac(self, z, W):
+        """f_dis(z, W) (3,) and d f_dis / d z (3,3); W is (m, 2)."""
+        zm, F = self._fj(np.asarray(z, float), np.asarray(W, float).T)
+        return np.asarray(zm).ravel(), np.asarray(F)
+
+    def covariance(self, z, W):
+        _, S = self.models.predict_np(np.asarray(z, float), np.zeros((3, 3)), W, self.Q_odo)
+        return 0.5 * (S + S.T) + WHEEL_COV_FLOOR * np.eye(3)
+
+
+def wheel_matrix(tick) -> np.ndarray:
+    """The m wheel-speed samples of a simulator tick as (m, 2)."""
+    return np.stack([w.omega for w in tick.odometry])
+
+
+# --- factors -------------------------------------------------------------------------------------
+def prior_factor(key, z0, sigma=PRIOR_SIGMA):
+    """e = z_0 - z0 (the known initial pose)."""
+    z0 = np.asarray(z0, float).copy()
+    eye = np.eye(z0.size)
+
+    def err(this, v, H):
+        if H is not None:
+            H[0] = eye
+        return v.atVector(key) - z0
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(z0.size, sigma), [key], err)
+
+
+def inertial_factor(k0, k1, u, Q_in):
+    """``eq:inertial_meas_1``: e = z_{k+1} - z_k - u_k, covariance Q_in."""
+    u = np.asarray(u, float).copy()
+    eye = np.eye(3)
+
+    def err(this, v, H):
+        if H is not None:
+            H[0] = -eye
+            H[1] = eye
+        return v.atVector(k1) - v.atVector(k0) - u
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.asarray(Q_in, float)),
+                              [k0, k1], err)
+
+
+def wheel_factor(k0, k1, W, Sigma, wheel: WheelModel):
+    """``eq:odo_meas``: e = z_{k+1} - f_dis(z_k, W), covariance Sigma."""
+    W = np.asarray(W, float).copy()
+    eye = np.eye(3)
+
+    def err(this, v, H):
+        zm, F = wheel.f_and_jac(v.atVector(k0), W)
+        if H is not None:
+            H[0] = -F
+            H[1] = eye
+        return v.atVector(k1) - zm
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.asarray(Sigma, float)),
+                              [k0, k1], err)
+
+
+def bearing_factor(kz, kl, y, R_vis):
+    """``eq:bearing``: e = y - h(z_k, l_j), covariance R_vis."""
+    y = np.asarray(y, float).copy()
+
+    def err(this, v, H):
+        h, Hz, Hl = bearing_single(v.atVector(kz), v.atPoint2(kl))
+        if H is not None:
+            H[0] = -Hz
+            H[1] = -Hl
+        return y - h
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.asarray(R_vis, float)),
+                              [kz, kl], err)
+
+
+def stacked_bearing_factor(kz, lkeys, Y, R_vis):
+    """All bearings of one tick: e = [y_j - h(z_k, l_j)]_j (2M,), blockdiag(R_vis, ...): the
+    cost of M ``bearing_factor``s, evaluated in one vectorised call."""
+    Y = np.asarray(Y, float).copy()
+    lkeys = list(lkeys)
+    M = len(lkeys)
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.kron(np.eye(M), np.asarray(R_vis, float)))
+
+    def err(this, v, H):
+        Lm = np.stack([v.atPoint2(kl) for kl in lkeys])
+        h, Hz, Hl = bearing_batch(v.atVector(kz), Lm)
+        if H is not None:
+            H[0] = -Hz.reshape(2 * M, 3)
+            for i in range(M):
+                B = np.zeros((2 * M, 2))
+                B[2 * i:2 * i + 2] = -Hl[i]
+                H[i + 1] = B
+        return (Y - h).ravel()
+
+    return gtsam.CustomFactor(noise, [kz] + lkeys, err)
+
+
+# --- landmark triangulation and the iSAM2 gate ------------------------------------------------------
+def world_rays(Z, Y):
+    """Map-frame unit rays (n,2) of body bearings Y (n,2) seen from poses Z (n,3)."""
+    b = Y / np.linalg.norm(Y, axis=1, keepdims=True)
+    c, s = np.cos(Z[:, 2]), np.sin(Z[:, 2])
+    return np.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1]], axis=1)
+
+
+def triangulate(Z, Y, R_inv, iters=8):
+    """Least-squares landmark from bearings Y (n,2) at poses Z (n,3) held fixed: linear ray
+    intersection, then Gauss-Newton on sum ||y - h(z, l)||^2_{R^-1}.
+
+    Returns (l (2,), cov (2,2), chi2, least depth along the rays) or None if degenerate.
+    """
+    Z, Y = np.asarray(Z, float), np.asarray(Y, float)
+    d = world_rays(Z, Y)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    A = n.T @ n
+    if np.linalg.cond(A) > 1e8:
+        return None
+    l = np.linalg.solve(A, np.einsum("ni,nj,nj->i", n, n, Z[:, :2]))
+    for _ in range(iters):
+        if np.min(np.linalg.norm(l - Z[:, :2], axis=1)) < 1e-6:
+            return None
+        y, _, Hl = bearing_batch(Z, np.broadcast_to(l, (len(Z), 2)))
+        JtJ = np.einsum("nai,ab,nbj->ij", Hl, R_inv, Hl)
+        Jte = np.einsum("nai,ab,nb->i", Hl, R_inv, Y - y)
+        try:
+            dl = np.linalg.solve(JtJ, Jte)
+        except np.linalg.LinAlgError:
+            return None
+        step = np.linalg.norm(dl)
+        if step > 1.0:
+            dl *= 1.0 / step
+        l = l + dl
+        if step < 1e-10:
+            break
+    y, _, Hl = bearing_batch(Z, np.broadcast_to(l, (len(Z), 2)))
+    e = Y - y
+    JtJ = np.einsum("nai,ab,nbj->ij", Hl, R_inv, Hl)
+    try:
+        cov = np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        return None
+    return (l, cov, float(np.einsum("na,ab,nb->", e, R_inv, e)),
+            float(np.min(np.einsum("ni,ni->n", d, l - Z[:, :2]))))
+
+
+@dataclass(frozen=True)
+class Gate:
+    """When a held-back landmark may enter iSAM2 (all must hold)."""
+
+    min_parallax_deg: float = 5.0
+    """Angle between the map-frame rays of its first and latest bearing [deg]."""
+    max_sigma: float = 0.1
+    """Largest std-dev of the triangulated point, poses fixed: sqrt(max eig cov) [m]."""
+    chi2_quantile: float = 0.999
+    """Reprojection chi2 (2n - 2 dof, R_vis) below this quantile."""
+    min_depth: float = 0.2
+    """Triangulated point at least this far in front of every ray [m] ..."""
+    max_range_factor: float = 1.5
+    """... and no farther than this times the sensor range from the latest pose."""
+
+
+def parallax_deg(d_first, d_last) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(d_first @ d_last)))))
+
+
+class PeerFailure(RuntimeError):
+    """A GTSAM solve failed (IndeterminantLinearSystem and the like), with where."""
+
+
+# --- iSAM2 (causal) ----------------------------------------------------------------------------------
+def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
+              relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
+              cov_every: int = 0, landmark_covariances: bool = False,
+              z0=(0.0, 0.0, 0.0)) -> dict:
+    """Causal iSAM2 over simulator ticks of scenario ``cfg`` (noise model, robot, sensor range).
+
+    ``cov_every`` n > 0: the marginal covariance of z_k at every tick k with k % n == 0
+    (computed after the tick's timer stopped). ``landmark_covariances``: the final marginals
+    of the mapped landmarks. Raises ``PeerFailure`` (naming the tick) if an update fails.
+
+    Returns a dict: poses (K,3) causal estimates; tick_s (K,) wall time of each tick (factor
+    construction, gate, update, estimate); update_s (K,) the ``ISAM2.update`` alone;
+    landmarks {id: (2,)} and smoothed_poses (K,3) after the last update; pose_covariances
+    {k: (3,3)}; landmark_covariances {id: (2,2)}; n_mapped, n_never_mapped, held_ticks_mean /
+    _max (ticks a landmark waited at the gate), rejections (gate counters), gate.
+    """
+    R_vis = np.asarray(cfg.R_vis, float)
+    R_inv = np.linalg.inv(R_vis)
+    Q_in = np.asarray(cfg.Q_in, float)
+    wheel = WheelModel(cfg) if use_wheels else None
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = relinearize_skip
+    isam = gtsam.ISAM2(params)
+    chi2_limit = {}
+
+    poses, tick_s, update_s, pose_cov = [], [], [], {}
+    causal = {}                       # k -> causal estimate of z_k (the gate's cheap checks)
+    mapped, held, waited = set(), {}, []
+    rejections = {"residual": 0, "sigma": 0, "depth": 0, "range": 0, "degenerate": 0}
+    z_prev = None
+    for tick in ticks:
+        k = tick.k
+        t0 = time.perf_counter()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            z_pred = np.asarray(z0, float).copy()
+            graph.add(prior_factor(X(0), z_pred))
+        else:
+            u = np.asarray(tick.inertial.delta, float)
+            z_pred = z_prev + u
+            graph.add(inertial_factor(X(k - 1), X(k), u, Q_in))
+            if use_wheels:
+                W = wheel_matrix(tick)
+                graph.add(wheel_factor(X(k - 1), X(k), W, wheel.covariance(z_prev, W), wheel))
+        values.insert(X(k), z_pred)
+        causal[k] = z_pred
+        new, seen_keys, seen_y = [], [], []
+        for j, y in zip(tick.bearings.ids.tolist(), tick.bearings.bearings):
+            if j in mapped:
+                seen_keys.append(L(j))
+                seen_y.append(y)
+                continue
+            obs = held.setdefault(j, [])
+            obs.append((k, np.asarray(y, float)))
+            if len(obs) < 3:
+                continue
+            k_first, y_first = obs[0]
+            d = world_rays(np.stack([causal[k_first], z_pred]), np.stack([y_first, y]))
+            if parallax_deg(d[0], d[1]) < gate.min_parallax_deg:
+                continue
+            # triangulated from the CURRENT estimates of the poses that saw it
+            Zs = np.stack([z_pred if kk == k else isam.calculateEstimateVector(X(kk))
+                           for kk, _ in obs])
+            tri = triangulate(Zs, np.stack([yy for _, yy in obs]), R_inv)
+            if tri is None:
+                rejections["degenerate"] += 1
+                continue
+            l, cov, c2, depth = tri
+            dof = 2 * len(obs) - 2
+            if dof not in chi2_limit:
+                chi2_limit[dof] = _chi2.ppf(gate.chi2_quantile, dof)
+            if c2 > chi2_limit[dof]:
+                rejections["residual"] += 1
+            elif math.sqrt(np.linalg.eigvalsh(cov)[-1]) > gate.max_sigma:
+                rejections["sigma"] += 1
+            elif depth < gate.min_depth:
+                rejections["depth"] += 1
+            elif np.linalg.norm(l - z_pred[:2]) > gate.max_range_factor * cfg.bearing_range:
+                rejections["range"] += 1
+            else:
+                new.append(j)
+                values.insert(L(j), l)
+                for kk, yy in obs:
+                    graph.add(bearing_factor(X(kk), L(j), yy, R_vis))
+                waited.append(k - k_first)
+        if seen_keys:
+            graph.add(stacked_bearing_factor(X(k), seen_keys, np.stack(seen_y), R_vis))
+        ta = time.perf_counter()
+        try:
+            isam.update(graph, values)
+            z_prev = np.asarray(isam.calculateEstimateVector(X(k)), float)
+        except RuntimeError as e:         # IndeterminantLinearSystemException and friends
+            raise PeerFailure(f"iSAM2 update at tick {k}: {' '.join(str(e).split())[:300]}") from e
+        tb = time.perf_counter()
+        for j in new:
+            mapped.add(j)
+            del held[j]
+        causal[k] = z_prev
+        poses.append(z_prev.copy())
+        tick_s.append(tb - t0)
+        update_s.append(tb - ta)
+        if cov_every and k % cov_every == 0:
+            pose_cov[k] = np.asarray(isam.marginalCovariance(X(k)), float)
+    est = isam.calculateEstimate()
+    lcov = ({j: np.asarray(isam.marginalCovariance(L(j)), float) for j in sorted(mapped)}
+            if landmark_covariances else {})
+    return {
+        "poses": np.array(poses), "tick_s": np.array(tick_s), "update_s": np.array(update_s),
+        "landmarks": {j: np.asarray(est.atPoint2(L(j)), float) for j in sorted(mapped)},
+        "smoothed_poses": np.stack([est.atVector(X(k)) for k in range(len(poses))]),
+        "pose_covariances": pose_cov, "landmark_covariances": lcov,
+        "n_mapped": len(mapped), "n_never_mapped": len(held),
+        "held_ticks_mean": float(np.mean(waited)) if waited else float("nan"),
+        "held_ticks_max": int(max(waited)) if waited else 0,
+        "rejections": rejections, "gate": asdict(gate),
+    }
+
+
+# --- batch Levenberg-Marquardt (offline bound) ---------------------------------------------------------
+def dead_reckoning(ticks, z0=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Inertial dead reckoning: z_0 + cumulative sum of the increments u_k, (K, 3)."""
+    z0 = np.asarray(z0, float)
+    u = np.array([t.inertial.delta for t in ticks[1:]], float).reshape(-1, 3)
+    return np.vstack([z0, z0 + np.cumsum(u, axis=0)])
+
+
+def observations(ticks) -> dict:
+    """{landmark id: [(k, y (2,)), ...]} in tick order."""
+    obs = {}
+    for t in ticks:
+        for j, y in zip(t.bearings.ids.tolist(), t.bearings.bearings):
+            obs.setdefault(j, []).append((t.k, np.asarray(y, float)))
+    return obs
+
+
+def chi2_at_infinity(Z, Y, R_inv, iters=10) -> float:
+    """Least chi2 of bearings Y (n,2) seen from poses Z (n,3) by a landmark at infinity: one
+    map-frame direction phi, h_k = u(phi - theta_k) (Gauss-Newton on phi from the mean ray)."""
+    d = world_rays(Z, Y)
+    phi = math.atan2(d[:, 1].sum(), d[:, 0].sum())
+    for _ in range(iters):
+        a = phi - Z[:, 2]
+        r = Y - np.stack([np.cos(a), np.sin(a)], 1)
+        du = np.stack([-np.sin(a), np.cos(a)], 1)
+        phi += np.einsum("na,ab,nb->", du, R_inv, r) / np.einsum("na,ab,nb->", du, R_inv, du)
+    a = phi - Z[:, 2]
+    r = Y - np.stack([np.cos(a), np.sin(a)], 1)
+    return float(np.einsum("na,ab,nb->", r, R_inv, r))
+
+
+def observable_landmarks(ticks, Z0, R_vis, max_sigma=0.5, min_rays=3, min_depth_chi2=9.0):
+    """(kept, dropped) landmark ids. Kept if the triangulation from ALL its bearings, seen from
+    the pose guess Z0 (never the truth), has sqrt(max eig cov) <= max_sigma [m], lies in front
+    of its rays, and explains the bearings better than the best point at infinity by at least
+    ``min_depth_chi2`` (a likelihood-ratio test of a finite depth; 9 = 3 sigma). The others
+    are practically unobservable (e.g. seen only while the robot creeps off at the start: 2 deg
+    of parallax against 1.8 deg of noise per ray): their cost falls towards infinity along the
+    ray and LM walks them off without converging (measured: 100 iterations on 3 s runs,
+    landmarks 10 km out; 5 iterations once they are left out)."""
+    R_inv = np.linalg.inv(np.asarray(R_vis, float))
+    keep = set()
+    obs = observations(ticks)
+    for j, o in obs.items():
+        if len(o) < min_rays:
+            continue
+        Zs, Ys = Z0[[k for k, _ in o]], np.stack([y for _, y in o])
+        tri = triangulate(Zs, Ys, R_inv)
+        if tri is not None and tri[3] > 0.05 and \
+                math.sqrt(np.linalg.eigvalsh(tri[1])[-1]) <= max_sigma and \
+                chi2_at_infinity(Zs, Ys, R_inv) - tri[2] >= min_depth_chi2:
+            keep.add(j)
+    return keep, set(obs) - keep
+
+
+def build_graph(ticks, cfg, *, use_wheels=False, init_poses=None, keep=None, z0=(0.0, 0.0, 0.0)):
+    """The factor graph of a whole run (bearings of landmarks in ``keep`` only, all if None),
+    the observations it holds and the pose guess (inertial dead reckoning unless given)."""
+    R_vis = np.asarray(cfg.R_vis, float)
+    wheel = WheelModel(cfg) if use_wheels else None
+    Z0 = dead_reckoning(ticks, z0) if init_poses is None else np.asarray(init_poses, float)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(prior_factor(X(0), z0))
+    obs = {}
+    for t in ticks:
+        k = t.k
+        if k > 0:
+            graph.add(inertial_factor(X(k - 1), X(k), t.inertial.delta, cfg.Q_in))
+            if use_wheels:
+                W = wheel_matrix(t)
+                graph.add(wheel_factor(X(k - 1), X(k), W, wheel.covariance(Z0[k - 1], W), wheel))
+        lk, ly = [], []
+        for j, y in zip(t.bearings.ids.tolist(), t.bearings.bearings):
+            if keep is not None and j not in keep:
+                continue
+            lk.append(L(j))
+            ly.append(y)
+            obs.setdefault(j, []).append((k, np.asarray(y, float)))
+        if lk:
+            graph.add(stacked_bearing_factor(X(k), lk, np.stack(ly), R_vis))
+    return graph, obs, Z0
+
+
+def initial_landmarks(obs, Z0, cfg) -> dict:
+    """Every landmark triangulated from poses Z0 (fallback: its first ray at 0.95 x range)."""
+    R_inv = np.linalg.inv(np.asarray(cfg.R_vis, float))
+    out = {}
+    for j, o in obs.items():
+        ks = [k for k, _ in o]
+        Ys = np.stack([y for _, y in o])
+        tri = triangulate(Z0[ks], Ys, R_inv) if len(o) >= 2 else None
+        if tri is not None and tri[3] > 0.05 and \
+                np.linalg.norm(tri[0] - Z0[ks[-1], :2]) < 3.0 * cfg.bearing_range:
+            out[j] = tri[0]
+        else:
+            out[j] = Z0[ks[0], :2] + 0.95 * cfg.bearing_range * world_rays(Z0[ks[:1]], Ys[:1])[0]
+    return out
+
+
+def run_batch_lm(ticks, cfg, *, use_wheels: bool = False, init_poses=None, keep="observable",
+                 max_sigma: float = 0.5, max_iterations: int = 100,
+                 landmark_covariances: bool = False, z0=(0.0, 0.0, 0.0)) -> dict:
+    """Levenberg-Marquardt over the whole run, to convergence (relative and absolute error
+    decrease 1e-12).
+
+    ``init_poses`` (K,3): the start (default inertial dead reckoning; landmarks triangulated
+    from it). ``keep``: landmark ids, None (all) or "observable" (``observable_landmarks``).
+    Raises ``PeerFailure`` if the solve fails. Returns a dict: poses (K,3), landmarks
+    {id: (2,)}, landmark_covariances {id: (2,2)} (if asked and the information at the optimum
+    is not singular; else marginals_error says why), total_s (the solve, without the
+    marginals), iterations, converged (stopped before max_iterations), initial_error,
+    final_error, dropped (ids left out).
+    """
+    ticks = list(ticks)
+    t0 = time.perf_counter()
+    Zi = dead_reckoning(ticks, z0) if init_poses is None else np.asarray(init_poses, float)
+    dropped = set()
+    if isinstance(keep, str):
+        keep, dropped = observable_landmarks(ticks, Zi, cfg.R_vis, max_sigma)
+    graph, obs, Z0 = build_graph(ticks, cfg, use_wheels=use_wheels, init_poses=Zi, keep=keep,
+                                 z0=z0)
+    values = gtsam.Values()
+    for k in range(len(ticks)):
+        values.insert(X(k), Z0[k])
+    for j, l in initial_landmarks(obs, Z0, cfg).items():
+        values.insert(L(j), l)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setErrorTol(0.0)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    try:
+        res = opt.optimize()
+    except RuntimeError as e:             # IndeterminantLinearSystemException and friends
+        raise PeerFailure(f"batch LM: {' '.join(str(e).split())[:300]}") from e
+    total_s = time.perf_counter() - t0
+    lcov, marginals_error = {}, None
+    if landmark_covariances and obs:
+        # undamped: a landmark barely observed (short runs) makes the information singular
+        # even where LM converged; then there are no covariances, but the solve stands
+        try:
+            marg = gtsam.Marginals(graph, res)
+            lcov = {j: np.asarray(marg.marginalCovariance(L(j)), float) for j in sorted(obs)}
+        except RuntimeError as e:
+            marginals_error = " ".join(str(e).split())[:200]
+    return {"poses": np.stack([res.atVector(X(k)) for k in range(len(ticks))]),
+            "landmarks": {j: np.asarray(res.atPoint2(L(j)), float) for j in sorted(obs)},
+            "landmark_covariances": lcov, "marginals_error": marginals_error,
+            "total_s": total_s, "iterations": int(opt.iterations()),
+            "converged": int(opt.iterations()) < max_iterations,
+            "initial_error": float(graph.error(values)), "final_error": float(graph.error(res)),
+            "dropped": sorted(dropped)}
+
+
+__all__ = ["Gate", "PRIOR_SIGMA", "PeerFailure", "WHEEL_COV_FLOOR", "WheelModel",
+           "bearing_batch", "bearing_factor", "bearing_single", "build_graph",
+           "chi2_at_infinity", "dead_reckoning", "inertial_factor", "initial_landmarks",
+           "observable_landmarks", "observations", "prior_factor", "run_batch_lm", "run_isam2",
+           "stacked_bearing_factor", "triangulate", "wheel_factor", "wheel_matrix", "world_rays"]

@@ -1,0 +1,56 @@
+"""The default profile on the hard suite (config/suite), against dead reckoning on the same
+measurements: the bars of the accuracy work that it meets, on fewer seeds than the study.
+
+The full study with GTSAM is the benchmark command (README, "Results on the hard suite"):
+``python -m bcmhe_ros.eval.peers --suite --seeds 10``. Here: the scenarios where the default
+meets every bar: two seeds of the multi-loop circle (where re-entered landmarks matter most),
+two of the sparse map, one of the snake corridor. Margins from the 10-seed study (README): on
+these runs our position RMSE is 0.13-0.45x inertial dead reckoning's and heading 0.05-0.16x
+(worst seed of these scenarios over 10 seeds: 0.80x, corridor_snake seed 6), so 0.6x catches
+a regression of the method on these seeds; their per-quarter pose NEES lay between 1.3 and 4.5,
+the bar is [1, 6]. What the default does NOT meet (the straight corridor's per-seed
+dead-reckoning bar, the dense map's late NEES) is listed in the README and not asserted here.
+"""
+import functools
+
+import numpy as np
+import pytest
+
+from bcmhe_ros.core.settings import DEFAULT_PROFILE
+from bcmhe_ros.eval import suite
+
+RUNS = {"circle3": (0, 1), "sparse": (0, 1), "corridor_snake": (0,)}
+
+
+@functools.lru_cache(maxsize=None)
+def record(scenario, seed, method):
+    job = suite.Job(scenario, str(suite.resolve_scenario(scenario)), (), seed, method)
+    r = suite.run_job(job)
+    assert r["ok"], r.get("error")
+    return r
+
+
+def ours(scenario, seed):
+    return record(scenario, seed, f"bcmhe:{DEFAULT_PROFILE}")
+
+
+@pytest.mark.parametrize("scenario, seed", [(s, k) for s, seeds in RUNS.items() for k in seeds])
+def test_default_beats_inertial_dead_reckoning_by_far(scenario, seed):
+    r, dr = ours(scenario, seed), record(scenario, seed, "dr_inertial")
+    assert r["pos_rmse_m"] < 0.6 * dr["pos_rmse_m"], (r["pos_rmse_m"], dr["pos_rmse_m"])
+    assert r["heading_rmse_rad"] < 0.6 * dr["heading_rmse_rad"], \
+        (r["heading_rmse_rad"], dr["heading_rmse_rad"])
+    assert r["n_landmarks"] == len(suite_landmarks(scenario)) and r["landmark_err_m"] < 0.05
+
+
+def suite_landmarks(scenario):
+    from sim_ros import Simulator, load_scenario
+    return Simulator(load_scenario(suite.resolve_scenario(scenario)), seed=0).landmark_ids
+
+
+@pytest.mark.parametrize("scenario", RUNS)
+def test_default_pose_covariance_is_consistent_in_every_quarter(scenario):
+    q = np.mean([ours(scenario, k)["pose_nees_quarters"] for k in RUNS[scenario]], axis=0)
+    assert np.all((q > 1.0) & (q < 6.0)), q
+    ln = np.mean([ours(scenario, k)["landmark_nees_mean"] for k in RUNS[scenario]])
+    assert 0.3 < ln < 6.0, ln
