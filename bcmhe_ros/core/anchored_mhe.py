@@ -39,6 +39,7 @@ from typing import Optional
 
 import numpy as np
 
+from .batched import left2, outer2, right
 from .conditional_prior import Attachments, cross_covariance
 from .estimate import TickEstimate
 from .landmark_init import initialise_from_bearings
@@ -94,6 +95,7 @@ class AnchoredMhe:
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.N = s.horizon
         self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions)
+        self._landmark_time = 0.0                # per tick: seconds in the per-landmark work
         self.SV = _sqrt_info(s.R_vis)
         self.Q_in_inv = np.linalg.inv(s.Q_in)
         self.links = s.motion_links
@@ -171,6 +173,7 @@ class AnchoredMhe:
     # -- one tick -----------------------------------------------------------------------------
     def _tick(self, k, stamp_ns, z_plus, P0, u, W, ids, Y, t0):
         timing = {}
+        self._landmark_time = 0.0
         rows, new = self._admit_new_landmarks(k, z_plus, ids, Y)
         rec = WindowRecord(k, stamp_ns, z_plus.copy(), P0, u, W, rows, Y)
         self.window.append(rec)
@@ -186,6 +189,8 @@ class AnchoredMhe:
             self._warm[r.k] = Zx[t]             # (a drift slot, if any, is Zx[len(win)])
         self._warm.pop(win[0].k - 1, None)
         timing["covariance"] = time.perf_counter() - t2
+        # of solve + covariance: the per-landmark work spread over the workers
+        timing["landmark_blocks"] = self._landmark_time
         self.k = k
         timing["total"] = time.perf_counter() - t0
         lm = self.map
@@ -360,9 +365,11 @@ class AnchoredMhe:
 
     def _linearise(self, win, problem, Z, L):
         p = problem
-        Hll, gl, Hzl, Hzz, gz, lcost = self.blocks.evaluate(
+        t0 = time.perf_counter()
+        Hll, gl, Hzl, Hzz, gz, lcost, M, SH, Sg = self.blocks.evaluate(
             L, Z, p["Y"], p["A"], p["E"], p["l0"], p["G"], p["SC"], p["za"], self.SV, p["F"],
-            p["B"])
+            p["B"], reduced=True)
+        self._landmark_time += time.perf_counter() - t0
         H, g, mcost = self._motion(win, Z, problem["drift"], problem["eta"], problem["factor"])
         w = Z.shape[0]
         for t in range(w):
@@ -370,7 +377,8 @@ class AnchoredMhe:
         for i, j, Hij in p["cross"]:    # attached priors couple zeta_0 and f
             H[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Hij
             H[3 * j:3 * j + 3, 3 * i:3 * i + 3] += Hij.T
-        return dict(Hll=Hll, gl=gl, Hzl=Hzl, H=H, g=g + gz, cost=lcost + mcost)
+        return dict(Hll=Hll, gl=gl, Hzl=Hzl, H=H, g=g + gz, cost=lcost + mcost, M=M,
+                    schur_H=SH, schur_g=Sg)
 
     def _gauss_newton(self, win, problem):
         """Gauss-Newton over (window states, window landmarks), landmarks eliminated by their
@@ -402,17 +410,14 @@ class AnchoredMhe:
 
     @staticmethod
     def _step(lin):
-        """The Gauss-Newton step with the landmarks eliminated (reduced state system)."""
-        M = np.linalg.inv(lin["Hll"])                        # (L,2,2)
-        K = lin["Hzl"] @ M                                   # (L,3w,2)
-        n = lin["H"].shape[0]
-        Kc = np.swapaxes(K, 0, 1).reshape(n, -1)             # (3w, 2L)
-        Bc = np.swapaxes(lin["Hzl"], 0, 1).reshape(n, -1)
-        S = lin["H"] - Kc @ Bc.T
-        rhs = lin["g"] - Kc @ lin["gl"].reshape(-1)
+        """The Gauss-Newton step with the landmarks eliminated (reduced state system; the
+        landmarks' Schur terms come from ``LandmarkBlocks.evaluate(reduced=True)``)."""
+        M = lin["M"]                                         # (L,2,2) H_ll^-1
+        S = lin["H"] - lin["schur_H"]
+        rhs = lin["g"] - lin["schur_g"]
         dz = -np.linalg.solve(_sym(S), rhs)
         dl = -np.einsum("lij,lj->li", M, lin["gl"] + np.einsum("lai,a->li", lin["Hzl"], dz))
-        lin["S"], lin["M"] = S, M
+        lin["S"] = S
         return dz.reshape(-1, 3), dl
 
     def _conditionals(self, win, problem, Z, L, lin):
@@ -437,23 +442,43 @@ class AnchoredMhe:
             rec.att_rows = rows
             return
         Pk_inv = np.linalg.inv(Pk)
-        T = np.swapaxes(Hzl, 1, 2) @ Spp                     # (L,2,n)
-        S_lk = -M @ T[:, :, kk]                              # Cov(l_j, zeta_k)
-        S_ll = _sym(M + M @ (T @ Hzl) @ M)                   # marginals
-        G = S_lk @ Pk_inv
         # Cov(L | zeta_k) = blockdiag(M) + K Sc K^T, K_j = M_j H_lz,j, Sc the states'
         # covariance given zeta_k: what the landmarks share through the other states. Its 3
-        # strongest directions become the loadings B on the common factor f_k; the rest of
-        # it stays in each landmark's own covariance.
+        # strongest directions (over all landmarks) become the loadings B on the common factor
+        # f_k; the rest of it stays in each landmark's own covariance.
         Sc = Spp - Spp[:, kk] @ Pk_inv @ Spp[kk, :]
         w_, V_ = np.linalg.eigh(_sym(Sc))
         half = V_ * np.sqrt(np.maximum(w_, 0.0))             # Sc = half half^T
-        A = (M @ np.swapaxes(Hzl, 1, 2)) @ half              # (L,2,n)
-        _, _, Vt = np.linalg.svd(A.reshape(-1, A.shape[2]), full_matrices=False)
-        V3 = Vt[:3].T                                        # (n,3)
-        B = A @ V3                                           # (L,2,3)
-        R = A - B @ V3.T
-        D = _sym(M + R @ np.swapaxes(R, 1, 2))
+        n_rows = rows.size
+        S_ll, G = np.empty((n_rows, 2, 2)), np.empty((n_rows, 2, 3))
+        A = np.empty((n_rows, 2, half.shape[1]))
+
+        def per_landmark(a, b):                              # rows a..b, independent
+            Ht = np.ascontiguousarray(np.swapaxes(Hzl[a:b], 1, 2))  # (l,2,n)
+            T = right(Ht, Spp)
+            Mb = M[a:b]
+            S_ll[a:b] = _sym(Mb + left2(left2(Mb, outer2(T, Ht)), Mb))   # marginals
+            G[a:b] = right(left2(-Mb, T[:, :, kk]), Pk_inv)  # Cov(l_j, zeta_k) Pi_k^-1
+            Ab = A[a:b] = right(left2(Mb, Ht), half)         # (l,2,n)
+            flat = Ab.reshape(-1, Ab.shape[2])
+            return flat.T @ flat                             # this block's A^T A
+
+        t0 = time.perf_counter()
+        gram = None
+        for part in self.blocks.map_blocks(per_landmark, n_rows):   # summed in block order
+            gram = part if gram is None else gram + part
+        _, V = np.linalg.eigh(_sym(gram))                    # right singular vectors of A
+        V3 = np.ascontiguousarray(V[:, ::-1][:, :3])         # (n,3), strongest first
+        B = np.empty((n_rows, 2, 3))
+        D = np.empty((n_rows, 2, 2))
+
+        def loadings(a, b):
+            Bb = B[a:b] = right(A[a:b], V3)                  # (l,2,3)
+            R = A[a:b] - right(Bb, np.ascontiguousarray(V3.T))
+            D[a:b] = _sym(M[a:b] + outer2(R, R))
+
+        self.blocks.map_blocks(loadings, n_rows)
+        self._landmark_time += time.perf_counter() - t0
         self.map.means[rows] = L
         self.map.covariances[rows] = S_ll
         beta = s.conditional_inflation

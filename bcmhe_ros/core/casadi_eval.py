@@ -229,6 +229,26 @@ class NativeFunction:
         if code != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
 
+    def call_addresses(self, in_addresses, out_addresses):
+        """Evaluate on raw addresses (ints) of buffers laid out as ``call_into`` requires.
+
+        No checks: for loops over row slices of arrays the caller allocated and checked once
+        (``core.window_landmarks``), where ``call_into``'s checks and ctypes casts cost more
+        than the evaluation itself."""
+        raw = getattr(self._local, "raw", None)
+        if raw is None:
+            ct = self._ctypes
+            raw = self._local.raw = ((ct.c_void_p * max(self._sz_arg, 1))(),
+                                     (ct.c_void_p * max(self._sz_res, 1))(),
+                                     (self._cint * max(self._sz_iw, 1))(),
+                                     (ct.c_double * max(self._sz_w, 1))())
+        arg, res, iw, w = raw
+        arg[:len(in_addresses)] = in_addresses
+        res[:len(out_addresses)] = out_addresses
+        code = self._eval(arg, res, iw, w, 0)
+        if code != 0:
+            raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
+
     def __call__(self, *args):
         ins, outs, arg, res, iw, w = self._slot()
         _load_inputs(self.function.name(), ins, args)

@@ -16,7 +16,10 @@ state subproblem's block-diagonal H_zz and gradient g_z, plus its cost.
 ``LandmarkBlocks`` evaluates them for all the window's landmarks in compiled chunks of a fixed
 size called through ctypes (the GIL is released, so worker threads run in parallel). The
 per-chunk sums of the H_zz blocks, g_z and cost are added in chunk order, so the result is
-bit-identical whatever the number of workers.
+bit-identical whatever the number of workers. With ``reduced=True`` the same workers also
+eliminate their landmarks: M_j = H_ll,j^-1 and, summed per fixed block of ``BLOCK`` landmarks
+(then over blocks in order), the Schur terms sum_j H_zl,j M_j H_zl,j^T and
+sum_j H_zl,j M_j g_l,j that the reduced state system of the Gauss-Newton step needs.
 """
 from __future__ import annotations
 
@@ -25,13 +28,20 @@ from concurrent.futures import ThreadPoolExecutor
 import casadi as ca
 import numpy as np
 
+from .batched import inv2, left2
 from .casadi_eval import NativeFunction
 from .models import bearing
 
 CHUNK = 16
 """Landmarks per compiled call (fixed: the reduction order must not depend on the workers)."""
-PARALLEL_MIN_CHUNKS = 8
-"""Below this many chunks one thread does them all (handing off costs more than it saves)."""
+BLOCK_CHUNKS = 8
+"""Chunks per unit of work (BLOCK = 128 landmarks): a worker takes whole blocks, and the
+landmarks' Schur terms are summed per block (numpy, which releases the GIL), then over blocks in
+order, so the sums do not depend on the number of workers."""
+BLOCK = BLOCK_CHUNKS * CHUNK
+PARALLEL_MIN_BLOCKS = 2
+"""Below this many blocks one thread does them all (handing off costs more than it saves:
+measured, README Speed)."""
 
 
 def build_landmark_block(W: int) -> ca.Function:
@@ -90,14 +100,16 @@ class LandmarkBlocks:
                                         thread_name_prefix="bcmhe_window") \
             if self.workers > 1 else None
 
-    def evaluate(self, Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B):
+    def evaluate(self, Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B, reduced: bool = False):
         """Lx (L,2), Z (w,3) window states (w <= W_max), Y (L,w,2), A (L,w), E (L,w), l0 (L,2),
         G (L,2,3), SC (L,2,2), za (L,3), SV (2,2), F (L,w), B (L,2,3).
 
         Returns H_ll (L,2,2), g_l (L,2), H_zl (L,3w,2), H_zz (w,3,3) and g_z (3w) summed over
-        the landmarks, and the summed cost."""
+        the landmarks, and the summed cost; with ``reduced`` also M (L,2,2) = H_ll^-1 and the
+        Schur terms sum H_zl M H_zl^T (3w,3w) and sum H_zl M g_l (3w)."""
         L, w, W = Lx.shape[0], Z.shape[0], self.W
-        n_chunks = max(1, -(-L // CHUNK))
+        n_blocks = max(1, -(-L // BLOCK))
+        n_chunks = n_blocks * BLOCK_CHUNKS
         Lp = n_chunks * CHUNK
         # Landmark-major C-order inputs: each chunk is a row slice whose memory is the
         # column-major layout of the mapped CasADi inputs (as in core.landmark_subproblem).
@@ -120,21 +132,50 @@ class LandmarkBlocks:
         H_zl = np.empty((Lp, 2, 3 * W))                  # column-major 3W x 2 per landmark
         H_zz = np.empty((n_chunks, 3 * W, 3))            # column-major 3 x 3W per chunk
         g_z, cost = np.empty((n_chunks, 3 * W)), np.empty((n_chunks, 1))
+        M = np.empty((Lp, 2, 2)) if reduced else None
+        SH = np.empty((n_blocks, 3 * w, 3 * w)) if reduced else None
+        Sg = np.empty((n_blocks, 3 * w)) if reduced else None
+        # chunk c's buffers: row slices, i.e. base address + c x (bytes of CHUNK rows); the
+        # shared Z and S_V stay put. All arrays above are fresh C-contiguous float64.
+        per_chunk = [LX, YY, AA, EE, L0, GG, SCC, ZA, FF, BB]
+        ins = [LX, Zc, YY, AA, EE, L0, GG, SCC, ZA, Sv, FF, BB]
+        outs = [H_ll, g_l, H_zl, H_zz, g_z, cost]
+        in_base = np.array([a.ctypes.data for a in ins], dtype=np.int64)
+        in_step = np.array([CHUNK * a[0].nbytes if any(a is b for b in per_chunk) else 0
+                            for a in ins], dtype=np.int64)
+        out_base = np.array([a.ctypes.data for a in outs], dtype=np.int64)
+        out_step = np.array([a[0].nbytes * (CHUNK if a.shape[0] == Lp else 1) for a in outs],
+                            dtype=np.int64)
+        call = getattr(self._chunk, "call_addresses", None)
 
-        def run(chunks):
-            for c in chunks:
-                a, b = c * CHUNK, (c + 1) * CHUNK
-                self._chunk.call_into(
-                    [LX[a:b], Zc, YY[a:b], AA[a:b], EE[a:b], L0[a:b], GG[a:b], SCC[a:b],
-                     ZA[a:b], Sv, FF[a:b], BB[a:b]],
-                    [H_ll[a:b], g_l[a:b], H_zl[a:b], H_zz[c], g_z[c], cost[c]])
+        def run(blocks):
+            for blk in blocks:
+                for c in range(blk * BLOCK_CHUNKS, (blk + 1) * BLOCK_CHUNKS):
+                    if call is not None:
+                        call((in_base + c * in_step).tolist(),
+                             (out_base + c * out_step).tolist())
+                        continue
+                    a, b = c * CHUNK, (c + 1) * CHUNK      # no compiler: CasADi's VM
+                    self._chunk.call_into(
+                        [LX[a:b], Zc, YY[a:b], AA[a:b], EE[a:b], L0[a:b], GG[a:b], SCC[a:b],
+                         ZA[a:b], Sv, FF[a:b], BB[a:b]],
+                        [H_ll[a:b], g_l[a:b], H_zl[a:b], H_zz[c], g_z[c], cost[c]])
+                if reduced:                              # eliminate this block's landmarks
+                    a, b = blk * BLOCK, (blk + 1) * BLOCK
+                    Mb = M[a:b] = inv2(np.swapaxes(H_ll[a:b], 1, 2))
+                    Hb = np.ascontiguousarray(H_zl[a:b, :, :3 * w]).reshape(-1, 3 * w)
+                    # K_l^T = M_l^T H_zl,l^T; rows l*2+i of Kt and Hb: landmark l, column i
+                    Kt = left2(np.swapaxes(Mb, 1, 2), Hb.reshape(b - a, 2, 3 * w))
+                    Kt = Kt.reshape(-1, 3 * w)
+                    SH[blk] = Kt.T @ Hb                  # sum_l K_l H_zl,l^T (one GEMM)
+                    Sg[blk] = Kt.T @ g_l[a:b].reshape(-1)
 
-        if self._pool is None or n_chunks < PARALLEL_MIN_CHUNKS:
-            run(range(n_chunks))
+        if self._pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
+            run(range(n_blocks))
         else:
-            share = -(-n_chunks // self.workers)
-            list(self._pool.map(run, [range(s, min(s + share, n_chunks))
-                                      for s in range(0, n_chunks, share)]))
+            share = -(-n_blocks // self.workers)
+            list(self._pool.map(run, [range(s, min(s + share, n_blocks))
+                                      for s in range(0, n_blocks, share)]))
         Hzz, gz, total = H_zz[0].copy(), g_z[0].copy(), float(cost[0, 0])
         for c in range(1, n_chunks):                     # chunk order, whatever the workers
             Hzz += H_zz[c]
@@ -142,8 +183,28 @@ class LandmarkBlocks:
             total += float(cost[c, 0])
         # H_zz: column-major 3 x 3W = C-order (3W, 3): block t is rows 3t..3t+2, transposed
         Hzz = Hzz[:3 * w].reshape(w, 3, 3).transpose(0, 2, 1)
-        return (np.swapaxes(H_ll[:L], 1, 2), g_l[:L], np.swapaxes(H_zl[:L, :, :3 * w], 1, 2),
-                Hzz, gz[:3 * w], total)
+        out = (np.swapaxes(H_ll[:L], 1, 2), g_l[:L], np.swapaxes(H_zl[:L, :, :3 * w], 1, 2),
+               Hzz, gz[:3 * w], total)
+        if not reduced:
+            return out
+        sh, sg = SH[0].copy(), Sg[0].copy()
+        for blk in range(1, n_blocks):                   # block order, whatever the workers
+            sh += SH[blk]
+            sg += Sg[blk]
+        return out + (M[:L], sh, sg)
+
+    def map_blocks(self, fn, L: int) -> list:
+        """fn(a, b) for the blocks [a, b) of ``BLOCK`` rows of 0..L, over the worker pool (each
+        worker a contiguous share of blocks); the results in block order. fn must only read
+        shared data and write its own rows, so results do not depend on the workers."""
+        n_blocks = max(1, -(-L // BLOCK))
+        spans = [(i * BLOCK, min(L, (i + 1) * BLOCK)) for i in range(n_blocks)]
+        if self._pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
+            return [fn(a, b) for a, b in spans]
+        share = -(-n_blocks // self.workers)
+        parts = self._pool.map(lambda part: [fn(a, b) for a, b in part],
+                               [spans[i:i + share] for i in range(0, n_blocks, share)])
+        return [r for part in parts for r in part]
 
     def close(self):
         if self._pool is not None:

@@ -7,11 +7,20 @@
    at 1 and 2 worker threads, with a check that both give bit-identical estimates.
 3. The solver choice: CasADi's IPOPT and sqpmethod against our Gauss-Newton on one problem.
 
+``--dense``: the whole tick of the default estimator with 100, 300, 1000 and 3000 landmarks
+seen per tick (the suite's dense map made denser), at 1 and 2 workers: p50/p99 of the tick,
+the per-stage medians, the speed-up, and a check that the estimates are bit-identical.
+``--map-size``: the per-tick cost with 1,000 and with 10,000 landmarks in the map at the same
+~33 seen per tick (the circle, its map padded at tick 0 with landmarks never seen again).
+
     python -m bcmhe_ros.eval.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
+    python -m bcmhe_ros.eval.benchmark --dense [--seen 100 300 1000 3000] [--duration 6]
+    python -m bcmhe_ros.eval.benchmark --map-size
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import time
@@ -41,6 +50,86 @@ def tick_latency(scenario: str, workers: int, seed: int = 0, horizon: int = 10,
             lat.append(e.timing["total"])
             seen.append(tick.bearings.ids.size)
     return np.array(lat), np.array(seen)
+
+
+STAGES = ("bookkeeping", "solve", "covariance", "landmark_blocks")
+"""The default estimator's stages (``TickEstimate.timing``; landmark_blocks is the part of
+solve + covariance spread over the workers)."""
+
+
+def _timed_run(ticks, settings, skip: int):
+    """Per-tick stage times [ms] (ticks after the first ``skip``) and the estimates."""
+    times, estimates = {k: [] for k in STAGES + ("total",)}, []
+    for tick, e in feed_ticks(ticks, settings):
+        estimates.append((e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances))
+        if tick.k > skip:
+            for key in times:
+                times[key].append(e.timing.get(key, np.nan) * 1e3)
+    return {k: np.array(v) for k, v in times.items()}, estimates
+
+
+def _identical(a, b) -> bool:
+    return len(a) == len(b) and all(np.array_equal(x, y) for ea, eb in zip(a, b)
+                                    for x, y in zip(ea, eb))
+
+
+def dense_ticks(seen: int, duration: float, seed: int = 0):
+    """The suite's dense map with ~``seen`` landmarks in view per tick (5.2 x seen in the map)."""
+    from .suite import resolve_scenario
+    cfg = load_scenario(resolve_scenario("dense"),
+                        overrides={"landmarks.count": int(round(5.2 * seen)), "duration": duration})
+    return cfg, Simulator(cfg, seed=seed).run()
+
+
+def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
+    """Rows of the --dense table. Each configuration runs ``repeats`` times, interleaved
+    (1, 2, 1, 2 workers), and each tick's time is the smallest over the repeats (the VM's
+    speed drifts between runs)."""
+    rows = []
+    for seen in seen_counts:
+        cfg, ticks = dense_ticks(seen, duration)
+        n_seen = np.mean([t.bearings.ids.size for t in ticks[1:]])
+        skip = profile(DEFAULT_PROFILE).horizon       # after the window has filled
+        runs = {1: [], 2: []}
+        for _ in range(repeats):
+            for workers in (1, 2):
+                runs[workers].append(_timed_run(ticks, settings_for_scenario(cfg, workers=workers),
+                                                skip))
+        out = {}
+        for workers, rs in runs.items():
+            best = {k: np.min([r[0][k] for r in rs], axis=0) for k in rs[0][0]}
+            out[workers] = best
+        identical = all(_identical(runs[1][0][1], r[1]) for w in (1, 2) for r in runs[w])
+        rows.append((n_seen, out, identical))
+    return rows
+
+
+def map_size_table(sizes=(1000, 10000), duration: float = 30.0, repeats: int = 2):
+    """Per-tick cost [ms] (p50, p99) at the same landmarks seen, with ``size`` landmarks in the
+    map: the circle's tick 0 also 'sees' size - 100 extra landmarks (unit bearings spread over
+    the circle) that are never seen again; ticks after 2N are timed."""
+    cfg = load_scenario("circle", overrides={"duration": duration})
+    ticks = Simulator(cfg, seed=0).run()
+    settings = settings_for_scenario(cfg)
+    skip = 2 * settings.horizon + 1
+    rows = []
+    for size in sizes:
+        t0 = ticks[0]
+        extra = size - cfg.landmarks.count
+        ang = np.linspace(-np.pi, np.pi, extra, endpoint=False)
+        ids = np.concatenate([t0.bearings.ids, 10 ** 6 + np.arange(extra)])
+        Y = np.concatenate([t0.bearings.bearings, np.stack([np.cos(ang), np.sin(ang)], 1)])
+        first = dataclasses.replace(t0, bearings=dataclasses.replace(t0.bearings, ids=ids,
+                                                                     bearings=Y))
+        feed = [first] + list(ticks[1:])
+        best = None
+        for _ in range(repeats):
+            times, est = _timed_run(feed, settings, skip)
+            best = times["total"] if best is None else np.minimum(best, times["total"])
+        n_map = est[-1][2].shape[0]
+        seen = np.mean([t.bearings.ids.size for t in ticks[skip + 1:]])
+        rows.append((size, n_map, seen, np.percentile(best, 50), np.percentile(best, 99)))
+    return rows
 
 
 def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: EstimatorSettings,
@@ -120,10 +209,47 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=30, help="repetitions of the landmark stage")
     parser.add_argument("--horizon", type=int, default=10, help="N of the tick-latency rows "
                         "(the default profile also runs at its own N) and the landmark stage")
+    parser.add_argument("--dense", action="store_true",
+                        help="whole-tick cost of the default estimator at many landmarks seen")
+    parser.add_argument("--seen", type=int, nargs="+", default=[100, 300, 1000, 3000],
+                        help="landmarks seen per tick for --dense")
+    parser.add_argument("--duration", type=float, default=6.0,
+                        help="simulated seconds per --dense run")
+    parser.add_argument("--map-size", action="store_true",
+                        help="per-tick cost with 1,000 and 10,000 landmarks in the map")
     args = parser.parse_args(argv)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}")
+    if args.dense:
+        n = profile(DEFAULT_PROFILE).horizon
+        print(f"\n## Whole tick, default profile ({DEFAULT_PROFILE}, N = {n}), dense map, "
+              f"{args.duration:g} s runs (ticks after the window filled; each tick's best of 2 "
+              f"interleaved runs)\n")
+        print("| seen per tick | workers | p50 [ms] | p99 [ms] | bookkeeping | solve | "
+              "covariance | of which landmark blocks | speed-up (p50) | bit-identical |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for n_seen, out, identical in dense_tick_table(args.seen, args.duration):
+            p1 = np.percentile(out[1]["total"], 50)
+            for workers in (1, 2):
+                t = out[workers]
+                p50 = np.percentile(t["total"], 50)
+                med = " | ".join(f"{np.median(t[k]):.2f}" for k in STAGES)
+                print(f"| {n_seen:.0f} | {workers} | {p50:.2f} | "
+                      f"{np.percentile(t['total'], 99):.2f} | {med} | {p1 / p50:.2f}x | "
+                      f"{identical} |")
+        return 0
+    if args.map_size:
+        print("\n## Map size: the same landmarks seen, more in the map (default profile, "
+              "circle, 1 worker; each tick's best of 2 runs)\n")
+        print("| landmarks in the map | seen per tick | p50 [ms] | p99 [ms] |")
+        print("|---|---|---|---|")
+        rows = map_size_table()
+        for size, n_map, seen, p50, p99 in rows:
+            print(f"| {n_map} | {seen:.1f} | {p50:.2f} | {p99:.2f} |")
+        print(f"\nratio {rows[-1][1]} / {rows[0][1]}: p50 {rows[-1][3] / rows[0][3]:.2f}x, "
+              f"p99 {rows[-1][4] / rows[0][4]:.2f}x")
+        return 0
     print(f"\n## Per visual tick, {args.scenario} (BcdMhe.step wall time)\n")
     print("| profile | N | workers | ticks | landmarks seen per tick (mean) | p50 [ms] | p99 [ms] "
           "| max [ms] |")

@@ -3,7 +3,7 @@ numpy computation, padding, and bit-identity for any number of workers."""
 import numpy as np
 import pytest
 
-from bcmhe_ros.core.window_landmarks import CHUNK, LandmarkBlocks
+from bcmhe_ros.core.window_landmarks import BLOCK, PARALLEL_MIN_BLOCKS, LandmarkBlocks
 
 RNG = np.random.default_rng(5)
 
@@ -88,13 +88,36 @@ def test_a_short_window_is_padded_exactly():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
+def test_schur_terms_equal_a_direct_elimination():
+    """reduced=True: M = H_ll^-1 and the summed Schur terms against numpy on the returned
+    per-landmark blocks (three blocks of BLOCK landmarks, the last one partial)."""
+    args = problem(L=2 * BLOCK + 37, w=7, seed=6)
+    out = LandmarkBlocks(W_max=9, workers=2).evaluate(*args, reduced=True)
+    Hll, gl, Hzl, M, SH, Sg = out[0], out[1], out[2], out[6], out[7], out[8]
+    np.testing.assert_allclose(M, np.linalg.inv(Hll), rtol=1e-12, atol=0)
+    K = Hzl @ M
+    np.testing.assert_allclose(SH, np.einsum("lai,lbi->ab", K, Hzl), rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(Sg, np.einsum("lai,li->a", K, gl), rtol=1e-11, atol=1e-9)
+    assert np.abs(SH).max() > 1.0 and SH.shape == (21, 21)      # real numbers, not zeros
+    plain = LandmarkBlocks(W_max=9, workers=1).evaluate(*args)
+    for a, b in zip(plain, out[:6]):                  # the reduction changes nothing else
+        assert np.array_equal(a, b)
+
+
 def test_bit_identical_for_any_worker_count():
-    args = problem(L=CHUNK * 11 + 5, w=8, seed=4)      # >= PARALLEL_MIN_CHUNKS chunks
-    outs = []
+    L = BLOCK * (PARALLEL_MIN_BLOCKS + 3) + 5        # parallel, uneven shares for 2 and 3
+    args = problem(L=L, w=8, seed=4)
+    outs, mapped = [], []
     for workers in (1, 2, 3):
         blocks = LandmarkBlocks(W_max=8, workers=workers)
-        outs.append(blocks.evaluate(*args))
+        outs.append(blocks.evaluate(*args, reduced=True))
+        mapped.append(blocks.map_blocks(lambda a, b: (a, b, args[0][a:b].sum(0)), L))
         blocks.close()
     for other in outs[1:]:
         for a, b in zip(outs[0], other):
             assert np.array_equal(a, b)
+    assert [(a, b) for a, b, _ in mapped[0]] == [(i * BLOCK, min(L, (i + 1) * BLOCK))
+                                                 for i in range(PARALLEL_MIN_BLOCKS + 4)]
+    for other in mapped[1:]:                          # the same blocks, in block order
+        assert [(a, b) for a, b, _ in other] == [(a, b) for a, b, _ in mapped[0]]
+        assert all(np.array_equal(x[2], y[2]) for x, y in zip(other, mapped[0]))

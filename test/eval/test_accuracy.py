@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from bcmhe_ros.eval.evaluation import run_scenario, run_ticks, settings_for_scenario
+from bcmhe_ros.eval.feed import feed_ticks
+from bcmhe_ros.eval.suite import resolve_scenario
 from sim_ros import Simulator, load_scenario
 
 
@@ -157,3 +159,20 @@ def test_smoothed_window_variant_changes_the_landmark_inputs_and_stays_accurate(
     for r in runs.values():
         s = r.summary()
         assert s["final_position_error_m"] < 0.3 and s["final_landmark_error_m"] < 0.3, s
+
+
+def test_dense_run_is_bit_identical_for_1_2_3_workers():
+    """~300 landmarks seen per tick (three blocks of the parallel landmark work): every
+    estimate of a whole run equal bit for bit whatever the number of workers."""
+    cfg = load_scenario(resolve_scenario("dense"),
+                        overrides={"landmarks.count": 1560, "duration": 3.0})
+    ticks = Simulator(cfg, seed=2).run()
+    assert np.mean([t.bearings.ids.size for t in ticks]) > 256
+    runs = []
+    for workers in (1, 2, 3):
+        runs.append([(e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances)
+                     for _, e in feed_ticks(ticks, settings_for_scenario(cfg, workers=workers))])
+    assert len(runs[0]) == len(ticks)
+    for other in runs[1:]:
+        for x, y in zip(runs[0], other):
+            assert all(np.array_equal(u, v) for u, v in zip(x, y))

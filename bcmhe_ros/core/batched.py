@@ -1,0 +1,43 @@
+"""Products and inverses of stacks of small per-landmark blocks, written so that worker
+threads run them in parallel.
+
+numpy's ``np.linalg`` gufuncs (``inv`` on a stack of 2x2 matrices) hold the GIL, and a stacked
+``matmul`` of tiny matrices is a loop of BLAS calls; on this project's 2-core machine two
+threads running ``np.linalg.inv`` on (128, 2, 2) stacks were slower than one (0.5-0.9x). The
+forms here use elementwise ufuncs and one BLAS GEMM per stack instead, both of which release
+the GIL. Every result row depends only on its own landmark's rows (and on shared matrices), so
+how the landmarks are split between threads never changes a bit of it.
+This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def inv2(H: np.ndarray) -> np.ndarray:
+    """Inverses of a stack (L, 2, 2) of invertible matrices, in closed form."""
+    a, b, c, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(H)
+    out[:, 0, 0], out[:, 0, 1] = d / det, -b / det
+    out[:, 1, 0], out[:, 1, 1] = -c / det, a / det
+    return out
+
+
+def left2(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """M_l X_l for M (L, 2, 2) and X (L, 2, k)."""
+    out = np.empty(X.shape, dtype=np.result_type(M, X))
+    out[:, 0] = M[:, 0, 0, None] * X[:, 0] + M[:, 0, 1, None] * X[:, 1]
+    out[:, 1] = M[:, 1, 0, None] * X[:, 0] + M[:, 1, 1, None] * X[:, 1]
+    return out
+
+
+def outer2(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """X_l Y_l^T for X, Y (L, 2, n): (L, 2, 2)."""
+    return (X[:, :, None, :] * Y[:, None, :, :]).sum(axis=-1)
+
+
+def right(X: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """X_l P for X (L, r, n) and one matrix P (n, k): a single GEMM, (L, r, k)."""
+    L, r, n = X.shape
+    return (np.ascontiguousarray(X).reshape(L * r, n) @ P).reshape(L, r, P.shape[1])
