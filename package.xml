@@ -27,24 +27,25 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <!-- /tf where available (ros/transforms.py imports it when present; the PyPI wheels of
+       this repository's venv lack it and the nodes then log that TF is off). -->
+  <exec_depend>tf2_msgs</exec_depend>
 
-  <!-- Third-party Python (rosdep keys from ros/rosdistro rosdep/python.yaml). -->
+  <!-- Third-party Python. Every key below is in ros/rosdistro rosdep/python.yaml (checked
+       against its master branch): python3-numpy, python3-scipy, python3-yaml,
+       python3-matplotlib (apt), casadi-pip and mcap-ros2-support (pip; the latter pulls in
+       mcap, whose own requirements are zstandard and lz4). threadpoolctl has no rosdep key:
+       `pip install threadpoolctl` (README, "With a ROS install"). -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- threadpoolctl (the estimator pins BLAS to one thread): Debian/Ubuntu ship it as
-       python3-threadpoolctl; if your rosdep has no key for it, pip install -r requirements.txt. -->
-  <exec_depend>python3-threadpoolctl</exec_depend>
-  <!-- CasADi: rosdep key `casadi-pip` (pip-only; there is no python3-casadi key). -->
   <exec_depend>casadi-pip</exec_depend>
-  <!-- MCAP: no key for the `mcap` PyPI package was found in rosdep/python.yaml;
-       this follows the pip-key convention (python3-<name>-pip). Until the key exists,
-       use `rosdep install -r` or install from requirements.txt. The same holds for
-       mcap-ros2-support, zstandard and lz4 (compression back-ends of mcap). -->
-  <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <!-- rosbags decodes the bags in the tests, as a third-party reader would. -->
+  <test_depend>python3-rosbags-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

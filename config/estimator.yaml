@@ -8,7 +8,7 @@
 # "circle" scenario (config/circle.yaml) and the paper, section VI.
 bcmhe_estimator:
   ros__parameters:
-    method: "anchored"                 # 'anchored' (default, README "The method") | 'bcd' (Algorithm 1 as written)
+    method: "anchored"                 # 'anchored' (default, README "The method") | 'bcd' (Algorithm 1 as written) | 'batch' (batch MHE P_k,ba)
     # -- robot, eq:diff_drive ---------------------------------------------------------------
     wheel_separation: 0.043            # D [m]; paper 0.043 (a real Jackal is ~0.43)
     wheel_radius_right: 0.1            # R_r [m]; paper 0.1
@@ -25,8 +25,9 @@ bcmhe_estimator:
     motion_links: "inertial+wheels"    # 'inertial' (paper) | 'wheels' | 'inertial+wheels'; 'bcd' needs 'inertial'
     max_landmark_step: 1.0             # largest landmark move of one iteration [m]; our choice
     # -- anchored ---------------------------------------------------------------------------
-    window_iterations: 2               # Gauss-Newton iterations of the window problem per tick
+    window_iterations: 2               # Gauss-Newton iterations of the window problem per tick (anchored, batch)
     reentry_inflation: 1.0             # >= 1, on the conditional of a landmark seen again after leaving the window
+    bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
     conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)
     # -- bcd (the paper's Algorithm 1) --------------------------------------------------------
     landmark_iterations: 3             # Gauss-Newton iterations of each (P_k,l,j) per tick; our choice
@@ -38,6 +39,11 @@ bcmhe_estimator:
                                        # 0 = at once (paper); > 0 is a parallax gate
     arrival_state_correction: true     # correct Pi_zz with the bearings in the arrival-cost EKF (paper);
                                        # false keeps the predicted Pi+_zz
+    # -- measurement input ------------------------------------------------------------------
+    bearing_max_angle: 3.141592653589793  # FOV gate [rad] off the body x axis, in (0, pi]; pi = no gate
+    bearing_norm_min: 0.5              # bearing points shorter than this are dropped (points_bad_norm)
+    bearing_norm_max: 1.5              # ... and longer than this (> bearing_norm_min); a bearing is ~unit
+    max_frame_points: 1000             # most points of one bearing frame used; excess dropped (points_over_cap)
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: [0.0, 0.0, 0.0]      # z_0 [m, m, rad]: the known initial pose = map origin
     initial_pose_variance: [1.0e-6, 1.0e-6, 1.0e-6]  # diag(Pi_zz,0); tiny but > 0 (known pose)
@@ -47,7 +53,7 @@ bcmhe_estimator:
     landmark_init_sigma_across: 0.1    # std-dev across the first ray [m], before that ray is fused
     # -- execution --------------------------------------------------------------------------
     workers: 1                         # landmark-subproblem threads; results identical for any count
-    chunk_size: 256                    # bcd: most landmarks per compiled call: 8, 16, ..., 256
+    chunk_size: 256                    # bcd: most landmarks per compiled call: one of 8, 16, 32, 64, 128, 256
     blas_threads: 1                    # BLAS/LAPACK threads (process-wide); 0 = leave alone
     compile_functions: true            # compile CasADi functions to C (cached in ~/.cache/bcmhe_ros)
     # -- node -------------------------------------------------------------------------------
@@ -56,6 +62,7 @@ bcmhe_estimator:
     path_max_length: 0                 # poses kept in bcmhe/path; 0 = all
     ellipse_sigma: 2.0                 # k of the k-sigma landmark ellipses; 2.0 holds 86.5% in 2D
     visualization_period: 0.0          # [s, wall] 0.0 = path/markers after every tick; T = at most every T s
+    visualization_budget: 0.2          # (0, 1] fraction of wall time path/markers may take when the node is behind
     diagnostics_period: 1.0            # [s, wall] period of /diagnostics (also sent at shutdown)
     stall_timeout: 2.0                 # [s, wall] give up on missing data after this long; 0.0 = never
     use_sim_time: false                # true when fed by sim_node (/clock) or a bag replay

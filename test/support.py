@@ -81,9 +81,10 @@ def last_message(path, topic):
 
 
 def write_sim_bag(path, scenario: str = 'circle', duration: float = 3.0, seed: int = 0,
-                  chunk_size: int = 128 * 1024) -> Path:
+                  chunk_size: int = 128 * 1024, inertial: bool = True) -> Path:
     """An MCAP of a simulated run's measurement and ground-truth topics, as sim_node and record
-    would produce it (log time = the header stamp), without DDS."""
+    would produce it (log time = the header stamp), without DDS. ``inertial=False`` leaves out
+    the /inertial_delta topic (a robot without an inertial source)."""
     from bcmhe_ros.bag.mcap_io import McapWriter
     from bcmhe_ros.ros import conversions as conv
     from bcmhe_ros.ros import topics
@@ -92,7 +93,8 @@ def write_sim_bag(path, scenario: str = 'circle', duration: float = 3.0, seed: i
     sim = Simulator(load_scenario(scenario, {'duration': duration}), seed=seed)
     with McapWriter(path, chunk_size=chunk_size, flush_interval_s=None) as w:
         for t in (*topics.MEASUREMENTS, *topics.GROUND_TRUTH):
-            w.add_topic(t.name, t.type, t.qos)
+            if inertial or t is not topics.INERTIAL_DELTA:
+                w.add_topic(t.name, t.type, t.qos)
         t0 = sim.cfg.t0_ns
         w.write(topics.GROUND_TRUTH_LANDMARKS.name,
                 conv.landmarks_to_cloud(t0, sim.landmark_ids, sim.landmarks), t0)
@@ -101,7 +103,7 @@ def write_sim_bag(path, scenario: str = 'circle', duration: float = 3.0, seed: i
                 w.write(topics.WHEEL_SPEEDS.name, conv.wheel_speeds_to_msg(sample),
                         sample.stamp_ns)
             stamp = tick.bearings.stamp_ns
-            if tick.inertial is not None:
+            if inertial and tick.inertial is not None:
                 w.write(topics.INERTIAL_DELTA.name, conv.inertial_to_msg(tick.inertial), stamp)
             w.write(topics.BEARINGS.name, conv.bearings_to_msg(tick.bearings), stamp)
             w.write(topics.GROUND_TRUTH_POSE.name, conv.truth_to_msg(tick.truth), stamp)

@@ -23,7 +23,8 @@ PYTHON_MODULE_KEYS = {
     'yaml': 'python3-yaml',
     'matplotlib': 'python3-matplotlib',
     'casadi': 'casadi-pip',
-    'mcap': 'python3-mcap-pip',
+    'mcap': 'mcap-ros2-support',     # pip key; pulls in mcap (rosdep/python.yaml has no mcap key)
+    'mcap_ros2': 'mcap-ros2-support',
 }
 
 MSG_IMPORT = re.compile(

@@ -8,7 +8,9 @@ messages, as far as readers can tell:
 * one ``cdr`` channel per topic carrying ``offered_qos_profiles`` (the YAML string of rosbag2's
   metadata version 9, see :func:`qos_to_metadata`) and ``topic_type_hash``;
 * message ``log_time`` = receive time and ``publish_time`` = send time, both in nanoseconds;
-* chunk, message, statistics and summary indexes on, so readers can seek and read topic subsets.
+* chunk, message, statistics and summary indexes on, so readers can seek and read topic subsets;
+* at close, the Metadata record ``rosbag2`` with ``serialized_metadata`` (rosbag2's bag metadata
+  YAML, version 9, ``ros_distro: jazzy``), which ``ros2 bag info`` reads.
 
 No node code lives here: it can be used from a node, a script or a test alike.
 """
@@ -17,17 +19,22 @@ from __future__ import annotations
 
 import heapq
 import importlib
+import io
 import json
 import os
 import re
 import sys
+import tempfile
 import time
-from typing import Any, BinaryIO, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import (Any, BinaryIO, Callable, Dict, Iterable, Iterator, List, Optional, Sequence,
+                    Tuple, Union)
 
 import yaml
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, ChunkIndex, Message, MessageIndex, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 from rclpy.duration import Duration, Infinite
 from rclpy.qos import (
@@ -71,6 +78,10 @@ LIBRARY = 'bcmhe_ros mcap_io (python mcap writer)'
 # DEFAULT_FLUSH_INTERVAL_S old: the loss is bounded by ~1 s whatever the data rate.
 DEFAULT_CHUNK_SIZE = 128 * 1024
 DEFAULT_FLUSH_INTERVAL_S = 1.0
+ROS_DISTRO = 'jazzy'
+"""The distribution this package targets; written as the bag's ``ros_distro`` unless the
+environment says ``ROS_DISTRO``."""
+ROSBAG2_METADATA = 'rosbag2'
 
 _SEPARATOR = '=' * 80
 # rosbag2 rosbag2_cpp/.../local_message_definition_source.cpp: field types in .msg text.
@@ -337,8 +348,61 @@ def metadata_to_qos(text: str) -> QoSProfile:
 # Writer
 # --------------------------------------------------------------------------------------------
 
+PARTIAL_SUFFIX = '.part'
+"""``atomic`` writers write ``<path>.part`` and rename it to ``<path>`` at close."""
+
+
+def partial_path(path: Union[str, os.PathLike]) -> str:
+    return os.fspath(path) + PARTIAL_SUFFIX
+
+
+def live_path(path: Union[str, os.PathLike]) -> str:
+    """Where the recording of ``path`` is now: its ``.part`` while a writer has it open."""
+    part = partial_path(path)
+    return part if os.path.exists(part) else os.fspath(path)
+
+
+class PathLock:
+    """An exclusive, non-blocking lock on ``<path>.lock`` (fcntl.flock; the file holds the
+    owner's pid). Released on :meth:`release` or when the process dies (the kernel drops the
+    lock; a stale file is taken over)."""
+
+    def __init__(self, path: Union[str, os.PathLike], what: str = 'writing'):
+        import fcntl
+
+        self.path = os.fspath(path) + '.lock'
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                owner = os.read(fd, 32).decode(errors='replace').strip() or '?'
+            finally:
+                os.close(fd)
+            raise BagError(f'{os.fspath(path)}: another process (pid {owner}) is {what} it; '
+                           f'choose another output') from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd: Optional[int] = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+
+
 class McapWriter:
     """An MCAP file in rosbag2's layout.  Not thread-safe: call it from one thread.
+
+    ``atomic=True`` (the recorder): the file is written as ``<path>.part`` under a
+    :class:`PathLock` on ``<path>`` (a second writer of the same path gets BagError instead of
+    interleaving its chunks), and renamed to ``<path>`` at close; a killed writer leaves the
+    footer-less ``.part``, which the readers here read up to its last complete chunk.
 
     ``flush_interval_s`` closes the open chunk at the first write (or :meth:`maybe_flush`) that
     comes that long after the previous flush, so a crash loses at most about that much data
@@ -347,13 +411,21 @@ class McapWriter:
 
     def __init__(self, path: Union[str, os.PathLike], chunk_size: int = DEFAULT_CHUNK_SIZE,
                  compression: str = 'zstd',
-                 flush_interval_s: Optional[float] = DEFAULT_FLUSH_INTERVAL_S):
+                 flush_interval_s: Optional[float] = DEFAULT_FLUSH_INTERVAL_S,
+                 atomic: bool = False):
         self.path = os.fspath(path)
         parent = os.path.dirname(os.path.abspath(self.path))
         os.makedirs(parent, exist_ok=True)
         comp = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE, '': CompressionType.NONE}[compression.lower()]
-        self._file: Optional[BinaryIO] = open(self.path, 'wb')
+        self._lock = PathLock(self.path, 'recording to') if atomic else None
+        self._file_path = partial_path(self.path) if atomic else self.path
+        try:
+            self._file: Optional[BinaryIO] = open(self._file_path, 'wb')
+        except BaseException:
+            if self._lock is not None:
+                self._lock.release()
+            raise
         self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=comp,
                               index_types=IndexType.ALL, repeat_channels=True,
                               repeat_schemas=True, use_chunking=True, use_statistics=True,
@@ -364,6 +436,10 @@ class McapWriter:
         self._types: Dict[str, str] = {}
         self._sequence: Dict[int, int] = {}
         self.message_counts: Dict[str, int] = {}
+        self._qos_text: Dict[str, str] = {}
+        self._first_log: Optional[int] = None
+        self._last_log: Optional[int] = None
+        self.ros_distro = os.environ.get('ROS_DISTRO') or ROS_DISTRO
         self._flush_interval_ns = (None if flush_interval_s is None
                                    else int(flush_interval_s * 1e9))
         self._last_flush = time.monotonic_ns()
@@ -379,10 +455,12 @@ class McapWriter:
         return topic in self._channels
 
     def add_topic(self, topic: str, type_name: str,
-                  qos_profile: Union[QoSProfile, Sequence[QoSProfile], None] = None) -> int:
+                  qos_profile: Union[QoSProfile, Sequence[QoSProfile], None] = None,
+                  definition: Optional[str] = None) -> int:
         """Register ``topic`` (schema once per type, one ``cdr`` channel); returns the channel
         id.  ``qos_profile``: the publishers' offered profile(s), stored as
-        ``offered_qos_profiles``; ``None`` stores an empty list."""
+        ``offered_qos_profiles``; ``None`` stores an empty list.  ``definition``: the schema
+        text for a type that is not installed here (default: :func:`message_definition`)."""
         self._check_open()
         full = normalize_type_name(type_name)
         if topic in self._channels:
@@ -391,16 +469,18 @@ class McapWriter:
             return self._channels[topic]
         schema_id = self._schemas.get(full)
         if schema_id is None:
+            text = message_definition(full) if definition is None else definition
             schema_id = self._writer.register_schema(
-                name=full, encoding='ros2msg', data=message_definition(full).encode('utf-8'))
+                name=full, encoding='ros2msg', data=text.encode('utf-8'))
             self._schemas[full] = schema_id
         profiles = [] if qos_profile is None else qos_profile
+        qos_text = qos_to_metadata(profiles)
         channel_id = self._writer.register_channel(
             topic=topic, message_encoding='cdr', schema_id=schema_id,
-            metadata={'offered_qos_profiles': qos_to_metadata(profiles),
-                      'topic_type_hash': type_hash(full)})
+            metadata={'offered_qos_profiles': qos_text, 'topic_type_hash': type_hash(full)})
         self._channels[topic] = channel_id
         self._types[topic] = full
+        self._qos_text[topic] = qos_text
         self._sequence[channel_id] = 0
         self.message_counts[topic] = 0
         return channel_id
@@ -433,6 +513,10 @@ class McapWriter:
             publish_time=log_time_ns if publish_time_ns is None else int(publish_time_ns),
             sequence=seq & 0xFFFFFFFF)
         self.message_counts[topic] += 1
+        self._first_log = log_time_ns if self._first_log is None else min(self._first_log,
+                                                                          log_time_ns)
+        self._last_log = log_time_ns if self._last_log is None else max(self._last_log,
+                                                                        log_time_ns)
         self._dirty = True
         self.maybe_flush()
 
@@ -460,6 +544,8 @@ class McapWriter:
             return
         self._closed = True
         try:
+            self._writer.add_metadata(ROSBAG2_METADATA, {
+                'serialized_metadata': self.rosbag2_metadata()})
             self._writer.finish()
         finally:
             if self._file is not None:
@@ -470,6 +556,38 @@ class McapWriter:
                     pass
                 self._file.close()
                 self._file = None
+                if self._file_path != self.path:
+                    os.replace(self._file_path, self.path)
+                if self._lock is not None:
+                    self._lock.release()
+
+    def rosbag2_metadata(self) -> str:
+        """The YAML that rosbag2 Jazzy's MCAP plugin stores at close in the Metadata record
+        ``rosbag2`` / ``serialized_metadata`` (``BagMetadata``, version 9): ``ros2 bag info``
+        reads duration, start, message counts and ``ros_distro`` from it."""
+        start = self._first_log or 0
+        duration = (self._last_log - start) if self._last_log is not None else 0
+        total = sum(self.message_counts.values())
+        name = os.path.basename(self.path)
+        data = {
+            'version': 9, 'storage_identifier': 'mcap',
+            'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': total,
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': topic, 'type': self._types[topic],
+                                    'serialization_format': 'cdr',
+                                    'offered_qos_profiles': self._qos_text[topic],
+                                    'type_description_hash': type_hash(self._types[topic])},
+                 'message_count': self.message_counts[topic]}
+                for topic in self._channels],
+            'compression_format': '', 'compression_mode': '',
+            'relative_file_paths': [name],
+            'files': [{'path': name, 'starting_time': {'nanoseconds_since_epoch': start},
+                       'duration': {'nanoseconds': duration}, 'message_count': total}],
+            'custom_data': {}, 'ros_distro': self.ros_distro,
+        }
+        return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
 
     def _check_open(self) -> None:
         if self._closed:
@@ -509,44 +627,204 @@ class _Decoder:
         return deserialize_message(data, cls)
 
 
-def _has_summary(stream: BinaryIO) -> bool:
-    """True if the file ends with a valid footer pointing at a summary with chunk indexes."""
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+DamageLog = Optional[Callable[[str], None]]
+
+
+class BagError(ValueError):
+    """A bag path that cannot be used; str() is one line naming the path and the problem."""
+
+
+def check_input_bag(path: Union[str, os.PathLike]) -> str:
+    """``path`` as a string if it is a readable file that starts with the MCAP magic;
+    otherwise BagError (no such file, a directory, unreadable, not an MCAP file)."""
+    p = os.fspath(path)
+    if os.path.isdir(p):
+        raise BagError(f'{p}: is a directory, not an MCAP file')
     try:
-        reader = SeekingReader(stream)
-        summary = reader.get_summary()
-        return summary is not None and len(summary.chunk_indexes) > 0
+        with open(p, 'rb') as f:
+            head = f.read(len(MCAP_MAGIC))
+    except FileNotFoundError:
+        raise BagError(f'{p}: no such file') from None
+    except OSError as e:
+        raise BagError(f'{p}: cannot read it: {e.strerror}') from None
+    if head != MCAP_MAGIC:
+        raise BagError(f'{p}: not an MCAP file (it does not begin with the MCAP magic bytes)')
+    return p
+
+
+def check_output_path(path: Union[str, os.PathLike]) -> str:
+    """``path`` as a string if a file can be created there (its directory exists and is
+    writable, and it is not a directory); otherwise BagError naming the problem."""
+    p = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(p))
+    if os.path.isdir(p):
+        raise BagError(f'{p}: is a directory; give a file name')
+    if not os.path.isdir(directory):
+        raise BagError(f'{p}: directory {directory} does not exist')
+    if os.path.exists(p) and not os.access(p, os.W_OK):
+        raise BagError(f'{p}: not writable (permission denied)')
+    try:                         # a real probe: os.access says yes to root on read-only mounts
+        fd, probe = tempfile.mkstemp(dir=directory, prefix='.write-probe-')
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise BagError(f'{p}: cannot write in {directory}: {e.strerror}') from None
+    return p
+
+
+def _summary(stream: BinaryIO):
+    """The summary of a file that ends with a valid footer and has chunk indexes, else None."""
+    try:
+        summary = SeekingReader(stream).get_summary()
+        return summary if summary is not None and len(summary.chunk_indexes) > 0 else None
     except Exception:  # noqa: BLE001 - any failure here means "no usable summary"
-        return False
+        return None
     finally:
         stream.seek(0)
 
 
-def _stream_records(stream: BinaryIO) -> Iterator[Any]:
-    """Records in file order, stopping silently where the file is cut off or damaged.
+def _has_summary(stream: BinaryIO) -> bool:
+    return _summary(stream) is not None
 
-    Chunks are CRC-checked (the writer stores their CRC), so a chunk cut short by a crash is
-    dropped whole rather than decoded into garbage."""
-    reader = StreamReader(stream, skip_magic=False, validate_crcs=True,
-                          record_size_limit=1 << 31)
-    iterator = reader.records
-    while True:
+
+def _chunk_records(chunk: Chunk) -> list:
+    """The records of a chunk, its CRC checked (mcap's ``validate_crc``)."""
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def _lost_in(stream: BinaryIO, chunk_index: ChunkIndex) -> Optional[int]:
+    """Messages of a chunk according to its message indexes (None if they are unreadable)."""
+    try:
+        n = 0
+        for offset in chunk_index.message_index_offsets.values():
+            stream.seek(offset + 1 + 8)
+            n += len(MessageIndex.read(ReadDataStream(stream)).records)
+        return n
+    except Exception:  # noqa: BLE001 - damaged index: count unknown
+        return None
+
+
+def _damage(log: DamageLog, path: str, offset: int, lost: Optional[int], why: str):
+    if log is not None:
+        what = 'an unknown number of messages' if lost is None else f'{lost} message(s)'
+        log(f'{path}: damaged chunk at byte offset {offset} ({why}): skipped, {what} lost')
+
+
+def _iter_indexed(stream: BinaryIO, summary, path: str, topic_set, damage: DamageLog):
+    """Messages of a summarised file in log-time order, chunk by chunk, each CRC-checked; a
+    damaged chunk is skipped and reported."""
+    heap: list = []
+    for i, ci in enumerate(summary.chunk_indexes):
+        if topic_set is not None and ci.message_index_offsets and not any(
+                summary.channels[c].topic in topic_set for c in ci.message_index_offsets
+                if c in summary.channels):
+            continue
+        heapq.heappush(heap, (ci.message_start_time, ci.chunk_start_offset, -1, i, ci))
+    while heap:
+        item = heapq.heappop(heap)
+        if item[2] >= 0:
+            yield item[4]
+            continue
+        ci = item[4]
         try:
-            record = next(iterator)
-        except StopIteration:
-            return
-        except Exception:  # noqa: BLE001 - EndOfFile, struct.error, zstd/CRC errors, ...
-            return
-        yield record
+            stream.seek(ci.chunk_start_offset + 1 + 8)
+            records = _chunk_records(Chunk.read(ReadDataStream(stream)))
+        except Exception as e:  # noqa: BLE001 - CRC, zstd/lz4, struct, overflow: damaged
+            _damage(damage, path, ci.chunk_start_offset, _lost_in(stream, ci),
+                    f'{type(e).__name__}: {e}'.strip())
+            continue
+        for n, record in enumerate(records):
+            if not isinstance(record, Message):
+                continue
+            channel = summary.channels.get(record.channel_id)
+            if channel is None or (topic_set is not None and channel.topic not in topic_set):
+                continue
+            schema = summary.schemas.get(channel.schema_id) if channel.schema_id else None
+            heapq.heappush(heap, (record.log_time, ci.chunk_start_offset, n, 0,
+                                  (schema, channel, record)))
 
 
-def _iter_raw(path: str, topics: Optional[Iterable[str]]
+_RECORD_CLASSES = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message,
+                   Opcode.METADATA: Metadata, Opcode.MESSAGE_INDEX: MessageIndex}
+
+
+def _linear_records(stream: BinaryIO, path: str = '', damage: DamageLog = None,
+                    truncated: DamageLog = None) -> Iterator[Any]:
+    """Every readable record in file order (chunks opened, CRC-checked), for files without a
+    usable summary (a recorder that was killed leaves no footer). A damaged chunk is skipped
+    and reported (messages lost: from the message indexes after it); the file's end inside a
+    record (cut off) ends the pass, reported through ``truncated``."""
+    if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        return
+    pending_damage = None                     # (offset, reason) of a chunk whose index follows
+    lost = 0
+
+    def settle():
+        nonlocal pending_damage, lost
+        if pending_damage is not None:
+            _damage(damage, path, pending_damage[0], lost or None, pending_damage[1])
+        pending_damage, lost = None, 0
+
+    while True:
+        offset = stream.tell()
+        head = stream.read(9)
+        if len(head) == 0:
+            break
+        if len(head) < 9:
+            settle()
+            if truncated is not None:
+                truncated(f'{path}: the file ends inside a record at byte offset {offset} (cut '
+                          f'off, no footer): read up to its last complete chunk')
+            return
+        opcode, length = head[0], int.from_bytes(head[1:], 'little')
+        content = stream.read(length) if length <= (1 << 34) else b''
+        if len(content) < length:
+            settle()
+            if truncated is not None:
+                truncated(f'{path}: the file ends inside a record at byte offset {offset} (cut '
+                          f'off, no footer): read up to its last complete chunk')
+            return
+        if opcode == Opcode.MESSAGE_INDEX and pending_damage is not None:
+            try:
+                lost += len(MessageIndex.read(ReadDataStream(io.BytesIO(content))).records)
+            except Exception:  # noqa: BLE001
+                pass
+            continue
+        settle()
+        if opcode == Opcode.FOOTER:
+            return
+        if opcode == Opcode.CHUNK:
+            try:
+                records = _chunk_records(Chunk.read(ReadDataStream(io.BytesIO(content))))
+            except Exception as e:  # noqa: BLE001 - CRC, zstd/lz4, struct, overflow: damaged
+                pending_damage = (offset, f'{type(e).__name__}: {e}'.strip())
+                continue
+            yield from records
+            continue
+        cls = _RECORD_CLASSES.get(opcode)
+        if cls is None or cls is MessageIndex:
+            continue
+        try:
+            yield cls.read(ReadDataStream(io.BytesIO(content)))
+        except Exception as e:  # noqa: BLE001 - a damaged record outside chunks
+            _damage(damage, path, offset, 1 if cls is Message else 0, f'{type(e).__name__}')
+    settle()
+
+
+def _stream_records(stream: BinaryIO) -> Iterator[Any]:
+    """Records in file order, stopping where the file is cut off, skipping damaged chunks."""
+    return _linear_records(stream)
+
+
+def _iter_raw(path: str, topics: Optional[Iterable[str]], damage: DamageLog = None,
+              truncated: DamageLog = None
               ) -> Iterator[Tuple[Optional[Schema], Channel, Message]]:
     topic_set = None if topics is None else set(topics)
     with open(path, 'rb') as stream:
-        if _has_summary(stream):
-            reader = SeekingReader(stream)
-            yield from reader.iter_messages(topics=None if topic_set is None else topic_set,
-                                            log_time_order=True)
+        summary = _summary(stream)
+        if summary is not None:
+            yield from _iter_indexed(stream, summary, path, topic_set, damage)
             return
         # Truncated (crash) or summary-less file: one linear pass up to the last complete
         # chunk, messages (still CDR bytes) sorted by log time in memory; equal log times keep
@@ -555,7 +833,7 @@ def _iter_raw(path: str, topics: Optional[Iterable[str]]
         channels: Dict[int, Channel] = {}
         heap: List[Tuple[int, int, Tuple[Optional[Schema], Channel, Message]]] = []
         counter = 0
-        for record in _stream_records(stream):
+        for record in _linear_records(stream, path, damage, truncated):
             if isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
@@ -573,28 +851,41 @@ def _iter_raw(path: str, topics: Optional[Iterable[str]]
             yield heapq.heappop(heap)[2]
 
 
-def read_raw_messages(path: Union[str, os.PathLike], topics: Optional[Iterable[str]] = None
+def read_raw_messages(path: Union[str, os.PathLike], topics: Optional[Iterable[str]] = None,
+                      damage: DamageLog = None, truncated: DamageLog = None
                       ) -> Iterator[Tuple[str, str, bytes, int, int]]:
     """As :func:`read_messages`, with the CDR bytes instead of a message (for republishing
     without a deserialize/serialize round trip)."""
-    for schema, channel, message in _iter_raw(os.fspath(path), topics):
+    for schema, channel, message in _iter_raw(os.fspath(path), topics, damage, truncated):
         yield (channel.topic, schema.name if schema is not None else '', bytes(message.data),
                message.log_time, message.publish_time)
 
 
-def read_messages(path: Union[str, os.PathLike], topics: Optional[Iterable[str]] = None
+def read_messages(path: Union[str, os.PathLike], topics: Optional[Iterable[str]] = None,
+                  damage: DamageLog = None, truncated: DamageLog = None
                   ) -> Iterator[RecordedMessage]:
     """Yield ``(topic, type_name, ros_message, log_time_ns, publish_time_ns)`` in log-time order.
 
     Messages are rclpy instances (``deserialize_message`` into the installed class), ready to be
     republished.  A file whose end was cut off (no footer/summary: the recorder crashed) is read
-    linearly up to its last complete chunk, without raising.
+    linearly up to its last complete chunk, without raising (``truncated(line)`` says so).
+
+    Every chunk's CRC is checked; a damaged chunk (CRC mismatch, undecompressible, garbled) is
+    skipped and ``damage(line)`` is called with one line naming its byte offset and the number
+    of messages lost; a message that does not deserialize is skipped and reported likewise.
     """
     decode = _Decoder()
-    for schema, channel, message in _iter_raw(os.fspath(path), topics):
+    for schema, channel, message in _iter_raw(os.fspath(path), topics, damage, truncated):
         type_name = schema.name if schema is not None else ''
-        yield (channel.topic, type_name, decode(type_name, message.data),
-               message.log_time, message.publish_time)
+        try:
+            msg = decode(type_name, message.data)
+        except Exception as e:  # noqa: BLE001 - garbage CDR in an unchecked chunk
+            if damage is not None:
+                damage(f'{os.fspath(path)}: message on {channel.topic} at log time '
+                       f'{message.log_time} does not deserialize ({type(e).__name__}): skipped, '
+                       f'1 message(s) lost')
+            continue
+        yield (channel.topic, type_name, msg, message.log_time, message.publish_time)
 
 
 def _channels_of(path: str) -> Tuple[Dict[int, Schema], Dict[int, Channel]]:

@@ -8,16 +8,30 @@ reliable only if every publisher is reliable, transient-local only if every publ
 it, and keep-all history so a burst is never cut by a queue depth.  The publishers' offered
 profiles go into the channel's ``offered_qos_profiles``, for replay.
 
-Times: ``log_time`` = wall clock (``time.time_ns()``) when the callback runs, as rosbag2's
-``recv_timestamp`` (node clock, system time when use_sim_time is false).  ``publish_time`` =
-the DDS source timestamp of the sample (rmw message info), as rosbag2 Jazzy's
-``send_timestamp``: it is on the same wall-clock epoch as ``log_time``, so ``log - publish`` is
-the transport latency.  The header stamp is not used: it is in simulated time (another epoch)
-and in the message anyway.  ``publish_time`` falls back to ``log_time`` where the rmw gives no
-source timestamp.
+Times.  With ``use_sim_time`` false (a live robot): ``log_time`` = wall clock
+(``time.time_ns()``) when the callback runs, as rosbag2's ``recv_timestamp``.  With
+``use_sim_time`` true (``--ros-args -p use_sim_time:=true``, as the main job runs every node):
+``log_time`` = the simulated time at reception (what ``ros2 bag record --use-sim-time`` does),
+so ``ros2 bag play`` paces the bag like the simulation: the newest /clock this recorder has
+received on its own keep-all /clock subscription, which the executor serves in turn with the
+other topics (the node's ROS clock, fed by a keep-last-1 subscription, runs ahead of a backlog;
+it is used only when /clock is not among the recorded topics).  Messages that arrive before any
+/clock are held and written with the first clock time (not 0, which would make a player wait).
+``publish_time`` = the DDS source timestamp of the sample (rmw message info, wall clock), as
+rosbag2 Jazzy's ``send_timestamp``; it falls back to ``log_time`` where the rmw gives none.
+
+``/tf``: where ``tf2_msgs`` does not import (the PyPI wheels), nobody here can publish it, so the
+recorder writes it itself from the poses it records: map -> base_link from ``/bcmhe/pose`` and
+map -> base_link_truth from ``/ground_truth/pose``, at the pose's log time (``bag.tf_bag``).
+Where it imports, ``/tf`` is recorded from the graph like any topic.
 
 The file is flushed at least every second and closed properly on Ctrl-C, SIGTERM,
 ``--max-duration`` or ``--stop-after-idle``; a crash loses at most about the last second.
+While recording, the data goes to ``PATH.part`` under a lock (``PATH.lock``, holding the pid):
+a second recorder of the same PATH exits with status 2 instead of corrupting it; at close the
+``.part`` is renamed to PATH. A killed recorder leaves ``PATH.part`` without a footer, which
+``run_bag`` and ``replay`` read up to its last complete chunk. An output that cannot be written
+(a read-only directory, a directory given as PATH) exits with status 2 and one line.
 """
 
 from __future__ import annotations
@@ -31,15 +45,22 @@ import time
 from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 import rclpy
+from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from rosgraph_msgs.msg import Clock
+from rclpy.serialization import deserialize_message
+
 from ..ros import topics
+from ..ros.topics import CLOCK, ESTIMATE_POSE, GROUND_TRUTH_POSE, TF
 from ..ros.node_main import isolate_dds_defaults
-from .mcap_io import McapWriter, get_message_class
+from ..ros.transforms import tf_message_class
+from .mcap_io import BagError, McapWriter, check_output_path, get_message_class
+from .tf_bag import TF_TYPE, tf_definition, tf_from_pose_msg
 
 DEFAULT_TOPICS = topics.names(topics.TOPICS)
 """The topics recorded when none are named (only names: each type is taken from the graph)."""
@@ -81,7 +102,19 @@ class Recorder(Node):
         self._started = time.monotonic()
         self._first_message: Optional[float] = None
         self._last_message: Optional[float] = None
-        self._timer = self.create_timer(discovery_period_s, self._on_timer)
+        self.sim_time = bool(self.get_parameter('use_sim_time').value)
+        self._latest_clock: Optional[int] = None
+        self._held: List[tuple] = []          # (topic, data, publish_time, sequence) before /clock
+        tf = TF.name
+        self.derive_tf = tf in self.topics and tf_message_class() is None
+        if self.derive_tf:
+            self.topics.remove(tf)
+            self.counts.pop(tf)
+            self._pose_classes = {t.name: t.msg_class
+                                  for t in (ESTIMATE_POSE, GROUND_TRUTH_POSE)}
+        # Wall-clock timer: under use_sim_time a ROS-clock timer would not fire before /clock.
+        self._timer = self.create_timer(discovery_period_s, self._on_timer,
+                                        clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self._discover()
 
     # -- state -------------------------------------------------------------------------------
@@ -102,7 +135,7 @@ class Recorder(Node):
         return sum(self.counts.values())
 
     def summary(self) -> str:
-        parts = ', '.join(f'{t}={self.counts[t]}' for t in self.topics)
+        parts = ', '.join(f'{t}={n}' for t, n in self.counts.items())
         return f'recorded {self.total} messages to {self.writer.path}: {parts}'
 
     # -- graph -------------------------------------------------------------------------------
@@ -138,9 +171,17 @@ class Recorder(Node):
                 subscription_qos(offered), raw=True)
             self.get_logger().info(f'recording {topic} [{type_name}]')
 
+    def _clock_ns(self) -> Optional[int]:
+        """The recorder's time for log_time (module docstring); None = no /clock yet."""
+        if not self.sim_time:
+            return time.time_ns()
+        if self._latest_clock is not None:
+            return self._latest_clock
+        now = self.get_clock().now().nanoseconds
+        return None if now == 0 else now
+
     def _on_message(self, topic: str, data: bytes, info: Any) -> None:
-        log_time = time.time_ns()
-        publish_time = log_time
+        publish_time = None
         sequence = None
         if isinstance(info, dict):
             source = int(info.get('source_timestamp') or 0)
@@ -149,15 +190,49 @@ class Recorder(Node):
             seq = info.get('publication_sequence_number')
             if isinstance(seq, int) and 0 < seq < 2**32:
                 sequence = seq
-        self.writer.write(topic, data, log_time, publish_time, sequence=sequence)
+        if self.sim_time and topic == CLOCK.name:
+            c = deserialize_message(data, Clock).clock
+            self._latest_clock = max(self._latest_clock or 0, c.sec * 10**9 + c.nanosec)
+        log_time = self._clock_ns()
+        if log_time is None:
+            self._held.append((topic, data, publish_time, sequence))
+            return
+        self._write_held(log_time)
+        self._write(topic, data, log_time, publish_time, sequence)
+
+    def _write_held(self, log_time: int) -> None:
+        held, self._held = self._held, []
+        for topic, data, publish_time, sequence in held:
+            self._write(topic, data, log_time, publish_time, sequence)
+
+    def _write(self, topic: str, data: bytes, log_time: int, publish_time: Optional[int],
+               sequence: Optional[int]) -> None:
+        self.writer.write(topic, data, log_time,
+                          log_time if publish_time is None else publish_time, sequence=sequence)
         self.counts[topic] += 1
+        if self.derive_tf and topic in self._pose_classes:
+            stamp_tf = tf_from_pose_msg(topic, deserialize_message(data,
+                                                                   self._pose_classes[topic]))
+            tf = TF.name
+            if not self.writer.has_topic(tf):
+                self.writer.add_topic(tf, TF_TYPE, [TF.qos], definition=tf_definition())
+                self.counts[tf] = 0
+            self.writer.write(tf, stamp_tf[1], log_time, log_time)
+            self.counts[tf] += 1
         now = time.monotonic()
         if self._first_message is None:
             self._first_message = now
         self._last_message = now
 
+    def flush_held(self) -> None:
+        """Write messages held for want of a /clock (at the clock time, or 0 if none came)."""
+        if self._held:
+            self._write_held(self._clock_ns() or 0)
+
     def _on_timer(self) -> None:
         self._discover()
+        if self._held and self._clock_ns() is not None:
+            self._write_held(self._clock_ns())
         self.writer.maybe_flush()
         now = time.monotonic()
         if self.max_duration_s is not None and now - self._started >= self.max_duration_s:
@@ -210,10 +285,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     topics = args.topics or list(DEFAULT_TOPICS)
 
     writer_kwargs = {} if args.chunk_size is None else {'chunk_size': args.chunk_size}
-    writer = McapWriter(args.output, **writer_kwargs)
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
+        check_output_path(args.output)
+        writer = McapWriter(args.output, atomic=True, **writer_kwargs)
+    except BagError as e:
+        print(f'record: {e}', file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f'record: {args.output}: {e.strerror}', file=sys.stderr)
+        return 2
     writer.add_metadata('bcmhe_ros', {
         'recorder': 'bcmhe_ros.bag.record', 'scenario': args.scenario or '',
-        'started_unix_ns': str(time.time_ns()), 'ros_distro': os.environ.get('ROS_DISTRO', '')})
+        'started_unix_ns': str(time.time_ns()), 'ros_distro': writer.ros_distro})
 
     # rclpy's own handlers would shut the context down under our feet; ours only ask the loop
     # to stop, and the loop wakes at least every 0.1 s to notice.
@@ -241,6 +325,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except (KeyboardInterrupt, ExternalShutdownException):
             recorder.request_stop('interrupted')
         drain(executor, recorder)
+        recorder.flush_held()
         if args.expect_topics is not None:
             got = sum(1 for t in recorder.topics if recorder.counts[t] > 0)
             if got < args.expect_topics:

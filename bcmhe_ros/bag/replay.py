@@ -1,13 +1,18 @@
 """``replay``: publish the messages of an MCAP file again, with their recorded timing.
 
-Node ``bcmhe_replay``.  Every message (or the ``--topics`` subset) is published on its topic, in
-log-time order, as the recorded CDR bytes (no deserialisation).
+Node ``bcmhe_replay``.  The estimator's inputs and the clock (``/wheel_speeds``,
+``/inertial_delta``, ``/bearings``, ``/clock``: ``topics.REPLAY_DEFAULT``, those the file has)
+are published on their topics, in log-time order, as the recorded CDR bytes (no
+deserialisation); never a bag's old estimates unless asked: ``--topics`` names the topics,
+``--all-topics`` replays everything (the ``Replayer`` class replays every topic when given none).
 
 QoS per topic.  From the channel's ``offered_qos_profiles`` when all recorded publishers agree on
 the policies that decide matching (reliability, durability, deadline, liveliness, lease), as
 ``ros2 bag play`` does; otherwise, or without that metadata, ``ros2 bag play``'s fallback:
-reliable, volatile, keep-last 10.  History: the recorded one when known, else keep-last 10
-(DDS does not tell a subscriber a writer's history, so recordings usually say ``unknown``).
+reliable, volatile, keep-last 10.  History: keep-all for every reliable topic (a keep-last
+writer overwrites samples a slow subscriber has not acknowledged yet: a paced replay lost wheel
+samples that way), else the recorded one when known, else keep-last 10 (DDS does not tell a
+subscriber a writer's history, so recordings usually say ``unknown``).
 Lifespan is dropped (an old sample expiring in the writer would be a loss).
 
 Timing.  ``--rate R`` publishes message ``i`` at ``start + (log_i - log_0) / R`` on the
@@ -44,7 +49,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 import time
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
@@ -55,12 +62,14 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from ..ros import topics
 from ..ros.node_main import isolate_dds_defaults
-from .mcap_io import get_message_class, read_qos, read_raw_messages, topics_and_types
+from .mcap_io import (BagError, check_input_bag, get_message_class, read_qos, read_raw_messages,
+                      topics_and_types)
 
 MEASUREMENT_TOPICS = topics.names(topics.MEASUREMENTS)
 CLOCK_TOPIC = topics.CLOCK.name
@@ -86,8 +95,8 @@ def replay_qos(offered: Sequence[QoSProfile], fast: bool) -> QoSProfile:
     """The profile to publish a topic with (see the module docstring)."""
     if offered and all(_same_offer(offered[0], q) for q in offered[1:]):
         rec = offered[0]
-        if rec.history == HistoryPolicy.KEEP_ALL:
-            history, depth = HistoryPolicy.KEEP_ALL, max(int(rec.depth), 1)
+        if rec.history == HistoryPolicy.KEEP_ALL or rec.reliability == ReliabilityPolicy.RELIABLE:
+            history, depth = HistoryPolicy.KEEP_ALL, max(int(rec.depth), 1000)
         elif rec.history == HistoryPolicy.KEEP_LAST and rec.depth > 0:
             history, depth = HistoryPolicy.KEEP_LAST, int(rec.depth)
         else:
@@ -130,6 +139,8 @@ class Replayer(Node):
         if rate < 0:
             raise ValueError('rate must be >= 0')
         self.path = os.fspath(path)
+        self.damage: List[str] = []
+        """One line per damaged chunk or message skipped (also printed to stderr)."""
         self.rate = float(rate)
         self.fast = self.rate == 0.0
         self.ack_window = max(int(ack_window), 0)
@@ -189,7 +200,8 @@ class Replayer(Node):
     # -- publishing --------------------------------------------------------------------------
     def _events(self) -> Iterator[Tuple[int, Optional[str], Any]]:
         """(log_time_ns, topic or None for a synthetic clock tick, payload) in time order."""
-        messages = read_raw_messages(self.path, self.topics)
+        messages = read_raw_messages(self.path, self.topics, damage=self._on_damage,
+                                     truncated=self._on_truncated)
         if self.clock_period_ns is None:
             for topic, _type, data, log_time, _pub in messages:
                 yield log_time, topic, data
@@ -202,6 +214,14 @@ class Replayer(Node):
                 yield next_tick, None, _clock_msg(next_tick)
                 next_tick += self.clock_period_ns
             yield log_time, topic, data
+
+    def _on_damage(self, line: str):
+        self.damage.append(line)
+        print(f'replay: {line}', file=sys.stderr, flush=True)
+
+    @staticmethod
+    def _on_truncated(line: str):
+        print(f'replay: {line}', file=sys.stderr, flush=True)
 
     def _publish(self, publisher: Any, payload: Any,
                  should_stop: Optional[Callable[[], bool]]) -> bool:
@@ -293,7 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      description='Replay an MCAP file onto ROS 2 topics.')
     parser.add_argument('path', metavar='FILE.mcap')
     parser.add_argument('--topics', nargs='+', default=None, metavar='TOPIC',
-                        help='replay only these topics')
+                        help='replay these topics (default: %s, those in the file)'
+                        % ' '.join(topics.names(topics.REPLAY_DEFAULT)))
+    parser.add_argument('--all-topics', action='store_true',
+                        help="replay every topic of the file, the bag's estimates included")
     parser.add_argument('--rate', type=float, default=1.0, metavar='R',
                         help='1.0 real time, 2.0 twice as fast, 0 as fast as possible '
                              'without loss (default: %(default)s)')
@@ -318,31 +341,64 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+EXIT_DAMAGED = 3
+"""Exit status when the file had damaged chunks: the rest was replayed."""
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Exit status: 0 done (also when stopped by SIGINT/SIGTERM), 1 not every message was
+    acknowledged, 2 bad arguments or an unusable FILE (one line on stderr), 3 the file had
+    damaged chunks (skipped, each named on stderr; the rest was replayed)."""
     isolate_dds_defaults()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(remove_ros_args(['replay'] + argv)[1:])
     rate = 0.0 if args.fast else args.rate
-    rclpy.init(args=['replay'] + argv)
+    try:
+        check_input_bag(args.path)
+    except BagError as e:
+        print(f'replay: {e}', file=sys.stderr)
+        return 2
+    # Our own SIGINT/SIGTERM handler: the context stays valid until the node is destroyed
+    # (rclpy's handler would invalidate it under a publish: "publisher's context is invalid").
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=['replay'] + argv, signal_handler_options=SignalHandlerOptions.NO)
     node: Optional[Replayer] = None
     status = 0
     try:
-        node = Replayer(args.path, topics=args.topics, rate=rate, clock_hz=args.clock,
+        if args.all_topics:
+            wanted = None
+        elif args.topics:
+            wanted = args.topics
+        else:
+            present = topics_and_types(args.path)
+            wanted = [t for t in topics.names(topics.REPLAY_DEFAULT) if t in present]
+        node = Replayer(args.path, topics=wanted, rate=rate, clock_hz=args.clock,
                         wait_for_subscribers=args.wait_for_subscribers,
                         wait_topics=args.wait_topics, ack_window=args.ack_window,
                         settle_s=args.settle)
-        node.run(should_stop=lambda: not rclpy.ok(), wait_timeout_s=args.wait_timeout)
-        if rclpy.ok() and not node.finish():
+        node.run(should_stop=lambda: stop.is_set() or not rclpy.ok(),
+                 wait_timeout_s=args.wait_timeout)
+        if not stop.is_set() and rclpy.ok() and not node.finish():
             print('replay: some messages were not acknowledged by every subscriber',
                   file=sys.stderr)
             status = 1
+        if node.damage:
+            status = EXIT_DAMAGED
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError as e:
+        if not stop.is_set():
+            print(f'replay: {e}', file=sys.stderr)
+            status = 1
     finally:
         if node is not None:
             print(node.summary(), flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return status
 
 

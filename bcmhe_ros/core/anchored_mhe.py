@@ -62,6 +62,17 @@ def _sym(P):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
+def _blocks(H, offset: int = 0):
+    """Writable view (n - offset, 3, 3) of the 3x3 blocks (l, l + offset) of H (3n x 3n, C
+    order): the block (tri)diagonal, without fancy indexing."""
+    n3 = H.shape[0]
+    e = H.itemsize
+    return np.lib.stride_tricks.as_strided(
+        H[:, 3 * offset:] if offset >= 0 else H[-3 * offset:, :],
+        shape=(n3 // 3 - abs(offset), 3, 3), strides=(3 * (n3 + 1) * e, n3 * e, e),
+        writeable=True)
+
+
 def _sqrt_info(cov):
     """Upper factors S with S^T S = cov^-1 (stacks)."""
     info = _sym(np.linalg.inv(cov))
@@ -151,7 +162,37 @@ class AnchoredMhe:
         prev = self.window[-1].z
         z_plus = prev + u if (u is not None and "wheels" not in self.links) \
             else self.models.f_dis_np(prev, W)
-        return self._tick(self.k + 1, int(stamp_ns), z_plus, None, u, W, ids, Y, t0)
+        gated = np.zeros(0, dtype=np.int64)
+        if s.bearing_gate > 0 and ids.size:
+            keep = self._gate(z_plus, W, ids, Y)
+            gated, ids, Y = ids[~keep], ids[keep], Y[keep]
+        return self._tick(self.k + 1, int(stamp_ns), z_plus, None, u, W, ids, Y, t0, gated)
+
+    def _gate(self, z_plus, W, ids, Y) -> np.ndarray:
+        """Which bearings of y_k pass the Mahalanobis gate (new landmarks always do): the
+        innovation y - h(z^+_k, l_j) against H_z P^+ H_z^T + H_l Pi_jj H_l^T + R_vis, with
+        P^+ = Pi_{k-1} plus the motion link's covariance (the wheel link's G Q_odo G^T when
+        it is used, else Q_in: the looser of what the prediction z^+ rests on)."""
+        s = self.settings
+        rows = self.map.lookup(ids)
+        known = rows >= 0
+        keep = np.ones(ids.size, dtype=bool)
+        if not known.any():
+            return keep
+        prev = self.window[-1]
+        if "wheels" in self.links:
+            _, _, Sig = self.models.wheel_links(prev.z[None], W[None], s.Q_odo)
+            P_plus = prev.P + Sig[0]
+        else:
+            P_plus = prev.P + s.Q_in
+        r = rows[known]
+        h, Hz, Hl = self.models.h_jac_batch(z_plus, self.map.means[r])
+        S = Hz @ P_plus @ np.swapaxes(Hz, 1, 2) + Hl @ self.map.covariances[r] @ \
+            np.swapaxes(Hl, 1, 2) + s.R_vis
+        e = Y[known] - h
+        d2 = np.einsum("li,li->l", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])
+        keep[np.flatnonzero(known)[d2 > s.bearing_gate]] = False
+        return keep
 
     def odometry_increment(self, wheel_speeds) -> np.ndarray:
         """f_dis(z_hat_{k-1}, omega) - z_hat_{k-1} (a stand-in for a lost u_{k-1})."""
@@ -171,7 +212,7 @@ class AnchoredMhe:
         self.close()
 
     # -- one tick -----------------------------------------------------------------------------
-    def _tick(self, k, stamp_ns, z_plus, P0, u, W, ids, Y, t0):
+    def _tick(self, k, stamp_ns, z_plus, P0, u, W, ids, Y, t0, gated=None):
         timing = {}
         self._landmark_time = 0.0
         rows, new = self._admit_new_landmarks(k, z_plus, ids, Y)
@@ -198,7 +239,8 @@ class AnchoredMhe:
             k=k, stamp_ns=stamp_ns, pose=rec.z.copy(), pose_covariance=rec.P.copy(),
             landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
             landmark_covariances=lm.covariances.copy(), seen_ids=ids.copy(),
-            new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing)
+            new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing,
+            gated_ids=gated if gated is not None else np.zeros(0, dtype=np.int64))
         return self._last
 
     def _admit_new_landmarks(self, k, z_plus, ids, Y):
@@ -348,17 +390,16 @@ class AnchoredMhe:
             zm, F, Sig = self.models.wheel_links(Z[:w - 1], Ws, s.Q_odo)
             info = _sym(np.linalg.inv(Sig + COV_FLOOR * np.eye(3)))
             blocks.append((Z[1:w] - zm, F, info))
-        H4 = H.reshape(nz, 3, nz, 3)
-        lo, hi = np.arange(w - 1), np.arange(1, w)
+        diag, upper, lower = _blocks(H), _blocks(H, 1), _blocks(H, -1)
         for d, F, info in blocks:
             # residual d_l = zeta_{l+1} - f(zeta_l): d/d zeta_{l+1} = I, d/d zeta_l = -F
             Id = np.einsum("lij,lj->li", info, d)
             cost += float(np.einsum("li,li->", d, Id))
             FtI = np.swapaxes(F, 1, 2) @ info
-            H4[hi, :, hi, :] += info
-            H4[lo, :, lo, :] += FtI @ F
-            H4[lo, :, hi, :] -= FtI
-            H4[hi, :, lo, :] -= np.swapaxes(FtI, 1, 2)
+            diag[1:w] += info
+            diag[:w - 1] += FtI @ F
+            upper[:w - 1] -= FtI
+            lower[:w - 1] -= np.swapaxes(FtI, 1, 2)
             g[3:3 * w] += Id.reshape(-1)
             g[:3 * w - 3] -= np.einsum("lij,lj->li", FtI, d).reshape(-1)
         return H, g, cost
@@ -372,8 +413,7 @@ class AnchoredMhe:
         self._landmark_time += time.perf_counter() - t0
         H, g, mcost = self._motion(win, Z, problem["drift"], problem["eta"], problem["factor"])
         w = Z.shape[0]
-        for t in range(w):
-            H[3 * t:3 * t + 3, 3 * t:3 * t + 3] += Hzz[t]
+        _blocks(H)[:w] += Hzz
         for i, j, Hij in p["cross"]:    # attached priors couple zeta_0 and f
             H[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Hij
             H[3 * j:3 * j + 3, 3 * i:3 * i + 3] += Hij.T

@@ -89,6 +89,18 @@ class Attachments:
         self.last["l"][rows], self.last["G"][rows], self.last["C"][rows] = l, G, C
         self.last["P"][rows] = P
 
+    def snapshot(self, rows: np.ndarray) -> tuple:
+        """What ``grow`` and ``record`` of ``rows`` can change (restored by :meth:`restore`)."""
+        return self.n, rows, {k: v[rows].copy() for k, v in self.last.items()}, \
+            {k: v[rows].copy() for k, v in self.prev.items()}
+
+    def restore(self, snap: tuple):
+        n, rows, last, prev = snap
+        self.n = n
+        for slots, saved in ((self.last, last), (self.prev, prev)):
+            for name, values in saved.items():
+                slots[name][rows] = values
+
     def before(self, rows: np.ndarray, k0: int) -> dict:
         """The latest conditional of each row with tick <= k0 (tick -1: none)."""
         use_last = self.last["tick"][rows] <= k0

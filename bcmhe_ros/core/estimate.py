@@ -20,3 +20,5 @@ class TickEstimate:
     seen_ids: np.ndarray             # (M,) ids seen at k
     new_ids: np.ndarray              # ids first seen at k
     timing: dict = field(default_factory=dict)  # seconds per stage of this tick
+    gated_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """ids whose bearing at k the Mahalanobis gate rejected (``bearing_gate``; anchored)."""

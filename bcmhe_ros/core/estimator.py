@@ -1,8 +1,9 @@
 """``BcdMhe``: the estimator you construct; the method is a setting.
 
 ``method: anchored`` (the default, ``core.anchored_mhe``) or ``method: bcd`` (the paper's
-Algorithm 1 as written, ``core.algorithm``; profiles ``paper`` and ``consistent``). Both take
-the same inputs and hand out the same ``TickEstimate``:
+Algorithm 1 as written, ``core.algorithm``; profiles ``paper`` and ``consistent``) or
+``method: batch`` (the paper's batch MHE P_k,ba that Algorithm 1 decomposes, ``core.batch_mhe``;
+profile ``batch``). All take the same inputs and hand out the same ``TickEstimate``:
 
     est = BcdMhe(settings)
     est.start(stamp_ns, ids, bearings)                                   # tick 0
@@ -14,18 +15,26 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .algorithm import Algorithm1
 from .anchored_mhe import AnchoredMhe
+from .batch_mhe import BatchMhe
 from .estimate import TickEstimate
+from .guard import EstimatorFault, estimate_is_sound, restore, snapshot
 from .settings import EstimatorSettings
 
-METHODS = {"anchored": AnchoredMhe, "bcd": Algorithm1}
+METHODS = {"anchored": AnchoredMhe, "bcd": Algorithm1, "batch": BatchMhe}
 
 
 class BcdMhe:
-    """The block-coordinate MHE of the settings' ``method``."""
+    """The block-coordinate MHE of the settings' ``method``.
+
+    A tick that raises or gives a non-finite estimate (or a covariance that is not positive
+    definite) is undone and run again without its bearings; if that fails too the state stays
+    as before the tick and ``EstimatorFault`` is raised (``core.guard``). ``faults`` lists
+    (tick stamp, reason, 'restored' or 'skipped') of each such tick."""
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = settings or EstimatorSettings()
@@ -33,6 +42,7 @@ class BcdMhe:
             threadpool_limits(limits=self.settings.blas_threads, user_api="blas")
         self.engine = METHODS[self.settings.method](self.settings)
         self.models = self.engine.models
+        self.faults: list = []
 
     @property
     def started(self) -> bool:
@@ -48,12 +58,45 @@ class BcdMhe:
 
     def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known); y_0 initialises the first landmarks."""
-        return self.engine.start(stamp_ns, ids, bearings)
+        return self._guarded(self.engine.start, (stamp_ns,), ids, bearings)
 
     def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
         """Visual tick k = previous + 1: wheel_speeds (m, 2) [right, left] rad/s at t_{k-1,i};
         inertial (3,) u_{k-1} (map frame); ids (M,), bearings (M, 2) y_k (body frame)."""
-        return self.engine.step(stamp_ns, wheel_speeds, inertial, ids, bearings)
+        return self._guarded(self.engine.step, (stamp_ns, wheel_speeds, inertial), ids, bearings)
+
+    def _guarded(self, call, args, ids, bearings) -> TickEstimate:
+        snap = snapshot(self.engine, ids)
+        reason = self._implausible(bearings)
+        frames = [(ids, bearings)] if reason is None else []
+        for frame in frames + [(np.zeros(0, np.int64), np.zeros((0, 2)))]:
+            try:
+                est = call(*args, *frame)
+            except Exception as e:  # noqa: BLE001 - any failure of the numerics: undo the tick
+                reason = reason or f'{type(e).__name__}: {e}'
+            else:
+                if estimate_is_sound(est):
+                    if reason is not None:
+                        self.faults.append((int(args[0]), reason, 'restored'))
+                    return est
+                reason = reason or 'non-finite estimate or covariance not positive definite'
+            restore(self.engine, snap)
+        self.faults.append((int(args[0]), reason, 'skipped'))
+        raise EstimatorFault(f'tick at {int(args[0])} ns failed ({reason}), also without its '
+                             f'bearings; skipped, the state is that of the tick before')
+
+    def _implausible(self, bearings) -> Optional[str]:
+        """Why a frame cannot be used as it is (None: it can). The TickAssembler drops such
+        points one by one; a direct caller's frame is left out whole."""
+        Y = np.asarray(bearings, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(Y)):
+            return 'non-finite bearings'
+        s = self.settings
+        norm = np.hypot(Y[:, 0], Y[:, 1])
+        if np.any((norm < s.bearing_norm_min) | (norm > s.bearing_norm_max)):
+            return (f'bearing norms outside [bearing_norm_min, bearing_norm_max] = '
+                    f'[{s.bearing_norm_min:g}, {s.bearing_norm_max:g}]')
+        return None
 
     def odometry_increment(self, wheel_speeds):
         """f_dis(z_hat_{k-1}, omega) - z_hat_{k-1}: what the wheels predict for u_{k-1}."""

@@ -58,6 +58,10 @@ class LandmarkMap:
         return self._born[:self._n]
 
     # -- changes ------------------------------------------------------------------------------
+    def lookup(self, ids: np.ndarray) -> np.ndarray:
+        """Rows of ``ids`` (M,), -1 for an id not in the map (nothing is added)."""
+        return np.array([self._index.get(j, -1) for j in ids.tolist()], dtype=np.int64)
+
     def admit(self, ids: np.ndarray, k: int) -> tuple[np.ndarray, list]:
         """Rows of ``ids`` (M,), adding the unknown ones as first seen at tick k.
 
@@ -96,3 +100,22 @@ class LandmarkMap:
         self._index[landmark_id] = i
         self._n = i + 1
         return i
+
+    # -- snapshot / restore (the estimator's guard against a poisoned tick) -------------------
+    def known_rows(self, ids) -> np.ndarray:
+        """Rows of the ids of ``ids`` that are already in the map."""
+        get = self._index.get
+        return np.fromiter((i for i in (get(j) for j in np.asarray(ids).tolist())
+                            if i is not None), dtype=np.int64)
+
+    def snapshot(self, rows: np.ndarray) -> tuple:
+        """What a tick that updates only ``rows`` and appends new rows can change."""
+        return self._n, rows, self._l[rows].copy(), self._P[rows].copy()
+
+    def restore(self, snap: tuple):
+        """Undo the changes since :meth:`snapshot`: rows added since are removed."""
+        n, rows, l, P = snap
+        for j in self._ids[n:self._n].tolist():
+            del self._index[j]
+        self._n = n
+        self._l[rows], self._P[rows] = l, P

@@ -18,18 +18,19 @@ from .robot import RobotParams
 
 WINDOW_STATE_MODES = ("filtered", "smoothed")
 BEARING_WEIGHTS = ("paper", "landmark_inflated")
-METHODS = ("anchored", "bcd")
+METHODS = ("anchored", "bcd", "batch")
 MOTION_LINKS = ("inertial+wheels", "inertial", "wheels")
 
 
 def setting(default, doc: str, *, low: Optional[float] = None, strict: bool = True,
-            size: Optional[int] = None, choices: Optional[tuple] = None):
+            size: Optional[int] = None, choices: Optional[tuple] = None,
+            high: Optional[float] = None):
     """A settings field: ``doc`` (one line per README row), and its valid values: numbers (or
-    every entry of a ``size``-long list) ``> low`` (``>= low`` if not ``strict``), or one of
-    ``choices``."""
+    every entry of a ``size``-long list) ``> low`` (``>= low`` if not ``strict``) and ``<= high``,
+    or one of ``choices``."""
     return field(default=default, metadata={"doc": " ".join(doc.split()), "low": low,
                                             "strict": strict, "size": size,
-                                            "choices": choices})
+                                            "choices": choices, "high": high})
 
 
 def describe(f: dataclasses.Field) -> str:
@@ -43,7 +44,8 @@ def describe(f: dataclasses.Field) -> str:
                                                             else "a number")
     if m["low"] is None:
         return f"{what} finite"
-    return f"{what} {'>' if m['strict'] else '>='} {m['low']:g}"
+    high = "" if m.get("high") is None else f" and <= {m['high']:g}"
+    return f"{what} {'>' if m['strict'] else '>='} {m['low']:g}{high}"
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,8 @@ class EstimatorSettings:
         "anchored", "'anchored' = the anchored block-coordinate MHE (default: conditional "
                     "arrival cost, landmarks eliminated in the state subproblem, README 'The "
                     "method'); 'bcd' = the paper's Algorithm 1 as written (profiles 'paper', "
-                    "'consistent').", choices=METHODS)
+                    "'consistent'); 'batch' = the paper's batch MHE P_k,ba with the full "
+                    "joint EKF arrival cost (profile 'batch').", choices=METHODS)
     # -- robot, eq:diff_drive ---------------------------------------------------------------
     wheel_separation: float = setting(
         0.043, "D [m], distance between the wheel sets (paper: 0.043; a real Jackal is ~0.43).",
@@ -94,12 +97,18 @@ class EstimatorSettings:
              "past it).", low=0.0)
     # -- anchored ---------------------------------------------------------------------------
     window_iterations: int = setting(
-        2, "anchored: Gauss-Newton iterations of the window problem per tick (each step "
-           "halved until the cost decreases).", low=1, strict=False)
+        2, "anchored, batch: Gauss-Newton iterations of the window problem per tick (each "
+           "step halved until the cost decreases).", low=1, strict=False)
     reentry_inflation: float = setting(
         1.0, "anchored: factor >= 1 on the conditional covariance a landmark seen again after "
              "leaving the window re-enters with (its correlations with the rest of the old map "
              "are not kept).", low=1.0, strict=False)
+    bearing_gate: float = setting(
+        0.0, "anchored: Mahalanobis gate on the bearings of known landmarks: a bearing whose "
+             "squared innovation distance (2 dof; innovation covariance from the predicted pose, "
+             "the landmark and R_vis) exceeds this is left out and reported in gated_ids; 0 = "
+             "no gate. Real data with misread markers: ~25 (p = 4e-6 for a good bearing).",
+        low=0.0, strict=False)
     conditional_inflation: float = setting(
         2.0, "anchored: factor >= 1 on each landmark's covariance conditional on the newest "
              "pose, for the correlations the star-shaped arrival cost drops (README).",
@@ -130,6 +139,23 @@ class EstimatorSettings:
         True, "bcd: correct Pi_zz with the bearings in the arrival-cost EKF (paper). False keeps the "
               "predicted Pi+_zz: the block-diagonal EKF then cannot grow overconfident in the "
               "pose.")
+    # -- measurement input (TickAssembler) -------------------------------------------------
+    bearing_max_angle: float = setting(
+        float(np.pi), "Field-of-view gate [rad]: bearing points more than this angle off the "
+                      "body x axis are dropped and counted (points_outside_fov); pi = no gate "
+                      "(MRCLAM's camera: ~0.55).", low=0.0, high=float(np.pi))
+    bearing_norm_min: float = setting(
+        0.5, "Bearing points shorter than this are dropped and counted (points_bad_norm): a "
+             "bearing is a unit vector plus noise (eq:bearing), so a norm far from 1 is a "
+             "corrupted value (e.g. a big-endian cloud read as little-endian).", low=0.0)
+    bearing_norm_max: float = setting(
+        1.5, "Bearing points longer than this are dropped and counted (points_bad_norm); "
+             "must be > bearing_norm_min.", low=0.0)
+    max_frame_points: int = setting(
+        1000, "Most points of one bearing frame used; the excess (after the other checks, "
+              "last points of the frame first) is dropped and counted (points_over_cap), so "
+              "one burst frame cannot stall the estimator (a 20,000-point frame took 164 ms).",
+        low=1, strict=False)
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: tuple = setting(
         (0.0, 0.0, 0.0), "z_0 [m, m, rad]: the known initial pose, origin of the map frame.",
@@ -154,7 +180,7 @@ class EstimatorSettings:
         low=1, strict=False)
     chunk_size: int = setting(
         256, "bcd: most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
-        low=1, strict=False)
+        choices=(8, 16, 32, 64, 128, 256))
     blas_threads: int = setting(
         1, "Threads of the BLAS/LAPACK library (process-wide, set when the estimator is built; "
            "0 leaves it alone). Its matrices are small: on 2 busy cores a multi-threaded "
@@ -172,8 +198,11 @@ class EstimatorSettings:
             if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
                 errors.append(f"dt_vis ({self.dt_vis}) must be an integer multiple of dt_odo "
                               f"({self.dt_odo})")
-        if self.method == "bcd" and self.motion_links != "inertial":
-            errors.append(f"motion_links must be 'inertial' for method 'bcd', got "
+        if not errors and self.bearing_norm_max <= self.bearing_norm_min:
+            errors.append(f"bearing_norm_max ({self.bearing_norm_max}) must be > "
+                          f"bearing_norm_min ({self.bearing_norm_min})")
+        if self.method in ("bcd", "batch") and self.motion_links != "inertial":
+            errors.append(f"motion_links must be 'inertial' for method {self.method!r}, got "
                           f"{self.motion_links!r}")
         if errors:
             raise ValueError("invalid estimator settings: " + "; ".join(errors))
@@ -201,8 +230,11 @@ class EstimatorSettings:
         ok = bool(np.all(np.isfinite(v)))
         if ok and m["low"] is not None:
             ok = bool(np.all(arr > m["low"]) if m["strict"] else np.all(arr >= m["low"]))
+        if ok and m.get("high") is not None:
+            ok = bool(np.all(arr <= m["high"]))
         if not ok:
             bound = "" if m["low"] is None else f" and {'>' if m['strict'] else '>='} {m['low']:g}"
+            bound += "" if m.get("high") is None else f" and <= {m['high']:g}"
             return [f"{name} must be finite{bound}, got {v!r}"]
         return []
 
@@ -254,12 +286,17 @@ PROFILES = {
     "consistent": {**_PAPER, "state_bearing_weight": "landmark_inflated",
                    "arrival_state_correction": False, "bcd_sweeps": 3,
                    "state_landmark_min_age": 20},
+    "batch": {"method": "batch", "horizon": 10, "motion_links": "inertial",
+              "window_iterations": 3},
 }
 """Named setting sets. 'anchored' is the default (the field defaults). 'anchored_inertial' is
 the same estimator without the wheel-odometry links (the information of the paper's MHE).
 'paper' is the paper's Algorithm 1 and equations as written. 'consistent' is 'paper' with
 bearings in (P_k,z) weighted by the landmark uncertainty, only landmarks tracked for 2 s in
-(P_k,z), no EKF state correction and 3 sweeps per tick (README: why)."""
+(P_k,z), no EKF state correction and 3 sweeps per tick (README: why). 'batch' is the
+paper's batch MHE P_k,ba (section III, ``core.batch_mhe``) on the same window, models and
+inputs as 'paper' (N = 10, inertial links), states and landmarks solved jointly with the full
+joint EKF arrival cost: the baseline the decomposition is measured against."""
 DEFAULT_PROFILE = "anchored"
 
 

@@ -35,6 +35,22 @@ Imperfect input (each case counted under its key in ``counters`` and reported on
   (``odometry_gaps``, one per filled sample).
 * a missing inertial increment is replaced by the odometry-predicted increment
   f_dis(z_hat_{k-1}, omega_{k-1,0..m-1}) - z_hat_{k-1} (``inertial_missing``).
+* bearing points more than ``bearing_max_angle`` from the body x axis (outside the camera's
+  field of view) are dropped (``points_outside_fov``, in ``points_dropped``); the frame is kept.
+* bearing points whose norm is outside [``bearing_norm_min``, ``bearing_norm_max``] (a bearing
+  is a unit vector plus noise; 1e155 or a byte-swapped value is garbage) are dropped
+  (``points_bad_norm``); beyond ``max_frame_points`` kept points per frame, the last ones are
+  dropped (``points_over_cap``); both count in ``points_dropped``.
+* a tick the estimator cannot compute (it raised, or its estimate is not finite or not
+  positive definite) is undone and run again without its bearings (``estimator_restored``);
+  if that fails too, the tick is skipped with the state of the tick before
+  (``estimator_failed``; ``core.guard``). No exception of the estimator leaves ``add_*``.
+
+Odometry only. With ``motion_links: wheels`` the estimator links its states by the wheel
+odometry alone: the inertial stream is not waited for (tick k runs once the bearings and the
+wheels have reached it) and increments that do arrive are counted (``inertial_unused``,
+informational) and set aside, so a robot without an inertial source (no ``inertial_delta``
+topic) runs tick by tick.
 * a missing bearing frame becomes an empty frame: the tick runs on odometry and inertial
   data alone (``bearings_missing``).
 * after ``flush()`` forced ticks through, data for a period already processed is dropped
@@ -54,6 +70,7 @@ import numpy as np
 
 from .estimate import TickEstimate
 from .estimator import BcdMhe
+from .guard import EstimatorFault
 from .measurements import BearingFrame, InertialDelta, WheelSpeeds
 from .settings import EstimatorSettings
 
@@ -62,7 +79,7 @@ ZERO_BEARING_NORM = 1e-9
 """Bearing points shorter than this are dropped (the estimator's own rejection threshold)."""
 INFORMATIONAL = frozenset({'wheel_speeds_before_start', 'inertial_before_start', 'ticks',
                            'forced_ticks', 'wheel_speeds_received', 'inertial_received',
-                           'bearings_received'})
+                           'bearings_received', 'inertial_unused'})
 """Counters that do not mean something was wrong with the input."""
 
 
@@ -74,7 +91,9 @@ def _counter_keys() -> list[str]:
     keys += ['wheel_speeds_nonfinite', 'wheel_speeds_before_start', 'inertial_nonfinite',
              'inertial_bad_interval', 'inertial_before_start', 'stamp_backwards',
              'points_dropped', 'points_nonfinite', 'points_zero', 'points_duplicate_id',
-             'odometry_gaps', 'inertial_missing', 'bearings_missing']
+             'points_outside_fov', 'points_bad_norm', 'points_over_cap', 'inertial_unused',
+             'odometry_gaps', 'inertial_missing', 'bearings_missing', 'estimator_restored',
+             'estimator_failed']
     return keys
 
 
@@ -110,6 +129,8 @@ class TickAssembler:
         self.m = settings.m
         self.dt_odo_ns = int(round(settings.dt_odo * 1e9))
         self.dt_vis_ns = self.m * self.dt_odo_ns
+        self.uses_inertial = 'inertial' in settings.motion_links
+        """False with ``motion_links: wheels``: the inertial stream is neither needed nor awaited."""
         self.estimator = estimator if estimator is not None else BcdMhe(settings)
         self._log = log
         self.counters = {k: 0 for k in _counter_keys()}
@@ -136,6 +157,24 @@ class TickAssembler:
         """Buffered records per stream (for diagnostics)."""
         return {s: len(b) for s, b in self.streams.items()}
 
+    def blocking_streams(self) -> list[str]:
+        """The streams the next tick still waits for (empty before tick 0)."""
+        t_k = self.next_stamp_ns
+        if t_k is None:
+            return []
+        st = self.streams
+        need = {'bearings': t_k, 'wheel_speeds': t_k - self.dt_odo_ns}
+        if self.uses_inertial:
+            need['inertial'] = t_k
+        return [s for s, t in need.items() if not st[s].reached(t)]
+
+    def backlog_ticks(self) -> int:
+        """Ticks between the last one run and the newest bearing frame received."""
+        last = self.streams['bearings'].last
+        if last is None or self._t_prev is None or last <= self._t_prev:
+            return 0
+        return (last - self._t_prev) // self.dt_vis_ns
+
     def problems(self) -> dict:
         """The non-zero counters that mean some input was rejected, repaired or replaced."""
         return {k: v for k, v in self.counters.items() if v and k not in INFORMATIONAL}
@@ -160,6 +199,10 @@ class TickAssembler:
     def add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
         s = 'inertial'
         self.counters[s + '_received'] += 1
+        if not self.uses_inertial:
+            self._report('inertial_unused', 'motion_links is wheels: inertial increments are '
+                         'not used')
+            return []
         delta = np.asarray(rec.delta, dtype=np.float64)
         if delta.shape != (3,):
             return self._reject(s, 'malformed', f'delta must have shape (3,), got {delta.shape}')
@@ -294,6 +337,40 @@ class TickAssembler:
                                  f'the frame is kept')
                     self.counters['points_dropped'] += n
             keep = ~dup & finite & ~zero
+            with np.errstate(invalid='ignore', over='ignore'):
+                norm = np.hypot(np.where(finite, Y[:, 0], 1.0), np.where(finite, Y[:, 1], 1.0))
+            s = self.settings
+            bad_norm = keep & ((norm < s.bearing_norm_min) | (norm > s.bearing_norm_max))
+            n = int(np.count_nonzero(bad_norm))
+            if n:
+                self.counters['points_bad_norm'] += n - 1
+                self._report('points_bad_norm', f'frame at {stamp} ns: dropped {n} point(s) '
+                             f'whose norm is outside [bearing_norm_min, bearing_norm_max] = '
+                             f'[{s.bearing_norm_min:g}, {s.bearing_norm_max:g}] (e.g. '
+                             f'{float(norm[bad_norm][0]):.3g}); the frame is kept')
+                self.counters['points_dropped'] += n
+            keep &= ~bad_norm
+            fov = self.settings.bearing_max_angle
+            if fov < np.pi:
+                with np.errstate(invalid='ignore'):
+                    outside = keep & (np.abs(np.arctan2(Y[:, 1], Y[:, 0])) > fov)
+                n = int(np.count_nonzero(outside))
+                if n:
+                    self.counters['points_outside_fov'] += n - 1
+                    self._report('points_outside_fov', f'frame at {stamp} ns: dropped {n} '
+                                 f'point(s) more than bearing_max_angle = {fov:g} rad off the '
+                                 f'body x axis; the frame is kept')
+                    self.counters['points_dropped'] += n
+                keep &= ~outside
+            cap = self.settings.max_frame_points
+            if np.count_nonzero(keep) > cap:
+                over = keep & (np.cumsum(keep) > cap)
+                n = int(np.count_nonzero(over))
+                self.counters['points_over_cap'] += n - 1
+                self._report('points_over_cap', f'frame at {stamp} ns: {n + cap} points, only '
+                             f'max_frame_points = {cap} used; dropped the last {n}')
+                self.counters['points_dropped'] += n
+                keep &= ~over
         if np.all(keep):
             return ids, Y.copy()
         return ids[keep], Y[keep]
@@ -305,17 +382,23 @@ class TickAssembler:
         if not self.started:
             if not st['bearings'].pending:
                 return out
-            out.append(self._start(min(st['bearings'].pending)))
+            est = self._start(min(st['bearings'].pending))
+            if est is None:
+                return out
+            out.append(est)
         while True:
             t_k = self._t_prev + self.dt_vis_ns
             forced = force_until is not None and t_k <= force_until
-            ready = (st['bearings'].reached(t_k) and st['inertial'].reached(t_k)
+            ready = (st['bearings'].reached(t_k)
+                     and (not self.uses_inertial or st['inertial'].reached(t_k))
                      and st['wheel_speeds'].reached(t_k - self.dt_odo_ns))
             if not (ready or forced):
                 return out
             if forced and not ready:
                 self.counters['forced_ticks'] += 1
-            out.append(self._step(t_k))
+            est = self._step(t_k)
+            if est is not None:
+                out.append(est)
 
     def _start(self, t0: int) -> TickEstimate:
         self._t0 = t0
@@ -328,8 +411,7 @@ class TickAssembler:
             for stamp in sorted(pending):
                 if not admit(stamp):
                     del pending[stamp]
-        est = self.estimator.start(t0, ids, Y)
-        return self._done(est)
+        return self._guarded(self.estimator.start, t0, ids, Y)
 
     def _step(self, t_k: int) -> TickEstimate:
         t_prev, m = self._t_prev, self.m
@@ -352,9 +434,13 @@ class TickAssembler:
             hold = w
         self._last_omega = W[-1].copy()
 
-        u = st['inertial'].pop(t_k)
-        if u is None:
-            u = self.estimator.odometry_increment(W)
+        u = st['inertial'].pop(t_k) if self.uses_inertial else None
+        if u is None and self.uses_inertial:
+            try:
+                with np.errstate(all='ignore'):
+                    u = self.estimator.odometry_increment(W)
+            except Exception:  # noqa: BLE001 - no state to predict from (tick 0 was skipped)
+                u = np.zeros(3)
             if not np.all(np.isfinite(u)):
                 u = np.zeros(3)
             self._report_n('inertial_missing', 1, f'no inertial increment ending at {t_k} ns; '
@@ -367,7 +453,25 @@ class TickAssembler:
                            f'runs without bearings')
         ids, Y = frame
         self._t_prev = t_k
-        est = self.estimator.step(t_k, W, u, ids, Y)
+        return self._guarded(self.estimator.step, t_k, W, u, ids, Y)
+
+    def _guarded(self, call, stamp: int, *args) -> Optional[TickEstimate]:
+        """The estimator's tick, its faults counted (``core.guard``); None if skipped."""
+        faults = getattr(self.estimator, 'faults', None)
+        n_faults = len(faults) if faults is not None else 0
+        try:
+            est = call(stamp, *args)
+        except EstimatorFault as e:
+            self._report('estimator_failed', str(e))
+            return None
+        except Exception as e:  # noqa: BLE001 - an estimator without the guard
+            self._report('estimator_failed', f'tick at {stamp} ns failed '
+                         f'({type(e).__name__}: {e}); skipped')
+            return None
+        if faults is not None and len(faults) > n_faults:
+            _, reason, _ = faults[-1]
+            self._report('estimator_restored', f'tick at {stamp} ns: {reason}; the state was '
+                         f'restored and the tick run again without its bearings')
         return self._done(est)
 
     def _report_n(self, kind: str, n: int, reason: str):

@@ -39,9 +39,9 @@ BLOCK_CHUNKS = 8
 landmarks' Schur terms are summed per block (numpy, which releases the GIL), then over blocks in
 order, so the sums do not depend on the number of workers."""
 BLOCK = BLOCK_CHUNKS * CHUNK
-PARALLEL_MIN_BLOCKS = 2
-"""Below this many blocks one thread does them all (handing off costs more than it saves:
-measured, README Speed)."""
+PARALLEL_MIN_BLOCKS = 8
+"""Below this many blocks (1024 landmarks) one thread does them all: measured on 2 cores
+(``benchmark --dense``, README Speed), 2 workers were 0.84x at 300 seen, 1.10x at 1000."""
 
 
 def build_landmark_block(W: int) -> ca.Function:

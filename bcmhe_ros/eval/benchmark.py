@@ -93,8 +93,9 @@ def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
         runs = {1: [], 2: []}
         for _ in range(repeats):
             for workers in (1, 2):
-                runs[workers].append(_timed_run(ticks, settings_for_scenario(cfg, workers=workers),
-                                                skip))
+                runs[workers].append(_timed_run(
+                    ticks, settings_for_scenario(cfg, workers=workers, max_frame_points=10 ** 6),
+                    skip))
         out = {}
         for workers, rs in runs.items():
             best = {k: np.min([r[0][k] for r in rs], axis=0) for k in rs[0][0]}
@@ -110,7 +111,7 @@ def map_size_table(sizes=(1000, 10000), duration: float = 30.0, repeats: int = 2
     the circle) that are never seen again; ticks after 2N are timed."""
     cfg = load_scenario("circle", overrides={"duration": duration})
     ticks = Simulator(cfg, seed=0).run()
-    settings = settings_for_scenario(cfg)
+    settings = settings_for_scenario(cfg, max_frame_points=10 ** 6)   # tick 0 holds the pad
     skip = 2 * settings.horizon + 1
     rows = []
     for size in sizes:

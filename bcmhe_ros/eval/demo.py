@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 import numpy as np
 
 from sim_ros import Simulator, load_scenario
 
+from ..bag.mcap_io import check_output_path
 from ..core.settings import DEFAULT_PROFILE, PROFILES
 from .evaluation import run_scenario, settings_for_scenario
 
@@ -77,13 +79,24 @@ def main(argv=None):
     parser.add_argument("--plot", default=None, help="PNG path (default runs/<scenario>.png)")
     args = parser.parse_args(argv)
 
-    cfg = load_scenario(args.scenario)
-    settings = settings_for_scenario(cfg, args.profile, workers=args.workers)
+    path = None
+    try:
+        cfg = load_scenario(args.scenario)
+        path = args.plot or os.path.join("runs", f"{cfg.name}.png")
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        check_output_path(path)
+        settings = settings_for_scenario(cfg, args.profile, workers=args.workers)
+    except OSError as e:                             # a user error: one line, exit 2
+        print(f"demo: {e.filename or path}: {e.strerror}" if e.strerror else f"demo: {e}",
+              file=sys.stderr)
+        return 2
+    except ValueError as e:                          # incl. BagError, FileNotFoundError above
+        print(f"demo: {e}", file=sys.stderr)
+        return 2
     result = run_scenario(args.scenario, seed=args.seed, settings=settings)
     sim = Simulator(cfg, seed=args.seed)
     truth = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
     print(format_summary(f"{cfg.name} / {args.profile} profile / seed {sim.seed}", result.summary()))
-    path = args.plot or os.path.join("runs", f"{cfg.name}.png")
     plot_run(result, truth, path, f"{cfg.name}, {args.profile} profile, seed {sim.seed}")
     print(f"  plot: {path}")
     return 0

@@ -13,7 +13,12 @@ Three steps, ``plan`` -> ``run`` -> ``report``:
      that differ from it (``ros.parameters``);
   2. ``record -o <out>/<scenario>.mcap`` (every topic of ``ros.topics``);
   3. ``sim_node`` with ``wait_for_subscribers:=3``: it starts publishing when the estimator,
-     the recorder and this job's start gate matched its measurement topics.
+     the recorder and this job's start gate matched its measurement topics; at rate 0 with
+     ``lockstep:=true``: tick k+1 only after the estimate of tick k.
+
+  All three run with ``use_sim_time:=true``: the recorder's log times are then the simulated
+  time at reception (``bag.record``), and with the lockstep every topic's log-time span is its
+  sim-time span, so ``ros2 bag play`` plays the bag in simulated real time.
 
 * ``run``: starts the three processes and watches them through a ``Monitor`` (this job's own
   node: the ROS graph and the estimator's ``/diagnostics``; it publishes nothing).
@@ -23,12 +28,17 @@ Three steps, ``plan`` -> ``run`` -> ``report``:
   recorder take it, without loss (reliable keep_all). When the sim has exited (it waits until
   every message was acknowledged), ``Monitor.drain`` waits until the estimator's
   ``/diagnostics`` report every tick done and the recording on disk holds every published
-  ``/bcmhe/pose`` (the recorder flushes at least every second). Then the estimator and the
-  recorder are stopped with SIGINT, in that order; a child that does not exit in time is
-  killed (its PID only) and reported.
+  ``/bcmhe/pose`` (the recorder flushes at least every second). Then the estimator is stopped
+  with SIGINT; the job reads what the sim and the estimator say they published per topic
+  (their last log lines) and waits until the recording on disk holds exactly that many
+  messages of every topic before it stops the recorder with SIGINT. A child that does not exit
+  in time is killed (its PID only) and reported.
 
-* ``report``: scores the bag (``bag.evaluate``), prints the summary, the bag's path and how to
-  replay it. Exit status 0 only if every child exited with 0 and the bag holds estimates.
+* ``report``: scores the bag (``bag.evaluate``), writes its trajectories in the TUM format
+  (``<bag without .mcap>_tum/estimate.tum``, ``ground_truth.tum``: ``bag.tum``), prints the
+  published and recorded counts per topic, the summary, the bag's path and how to replay it.
+  Exit status 0 only if every child exited with 0, every published message was recorded and
+  the bag holds estimates.
 
 DDS stays on loopback in a domain of its own (``ROS_AUTOMATIC_DISCOVERY_RANGE``,
 ``ROS_DOMAIN_ID``: set if not already set; the children inherit them).
@@ -38,6 +48,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -57,7 +68,8 @@ from rclpy.signals import SignalHandlerOptions
 from sim_ros.scenario import load_scenario
 
 from ..bag.evaluate import evaluate_bag, format_summary
-from ..bag.mcap_io import read_raw_messages
+from ..bag.mcap_io import BagError, PathLock, check_output_path, live_path, read_raw_messages
+from ..bag.tum import write_tum
 from ..core.settings import DEFAULT_PROFILE, PROFILES, EstimatorSettings, profile
 from ..ros import conversions as conv
 from ..ros import topics
@@ -149,9 +161,29 @@ class JobFailed(RuntimeError):
 
 def _count(path: Path, topic: str) -> int:
     try:
-        return sum(1 for _ in read_raw_messages(path, [topic]))
+        return sum(1 for _ in read_raw_messages(live_path(path), [topic]))
     except (OSError, ValueError):
         return 0
+
+
+def count_topics(path: Path) -> dict:
+    """{topic: messages} of a bag (also of one still being written: up to its last chunk)."""
+    counts: dict = {}
+    try:
+        for topic, *_ in read_raw_messages(live_path(path)):
+            counts[topic] = counts.get(topic, 0) + 1
+    except (OSError, ValueError):
+        pass
+    return counts
+
+
+_COUNT = re.compile(r'(/[\w/]+)=(\d+)')
+
+
+def published_counts(log: str, marker: str) -> dict:
+    """{topic: n} from the last log line containing ``marker`` ('/topic=n' pairs)."""
+    lines = [line for line in log.splitlines() if marker in line]
+    return {t: int(n) for t, n in _COUNT.findall(lines[-1])} if lines else {}
 
 
 class Monitor:
@@ -260,6 +292,20 @@ class Monitor:
             self.spin(0.5)
         return problems
 
+    def wait_recorded(self, expected: dict, bag: Path) -> list:
+        """Until the recording on disk holds ``expected`` messages per topic (the recorder
+        flushes at least every second); returns the shortfalls after RECORDING_TIMEOUT_S."""
+        end = time.monotonic() + RECORDING_TIMEOUT_S
+        while True:
+            got = count_topics(bag)
+            short = {t: (got.get(t, 0), n) for t, n in expected.items() if got.get(t, 0) < n}
+            if not short:
+                return []
+            if time.monotonic() > end or not self.children['recorder'].alive:
+                return [f'the recording holds {g} of the {n} messages published on {t}'
+                        for t, (g, n) in short.items()]
+            self.spin(0.5)
+
     def close(self):
         self.executor.shutdown()
         self.node.destroy_node()
@@ -284,6 +330,36 @@ class Plan:
     argv: dict = field(default_factory=dict)       # child name -> command line
 
 
+def _output(out: str, name: str) -> Path:
+    """The bag of this job: ``--out FILE.mcap`` as given; ``--out DIR``: ``DIR/<name>.mcap``,
+    or ``DIR/<name>-2.mcap``, ``-3``, ... while another main job is writing the name before
+    (each job holds a lock on its name, ``<bag>.job.lock``, for its whole run). BagError (one
+    line) if the place cannot be written."""
+    target = Path(out)
+    if target.suffix == '.mcap':
+        candidates = [target]
+    else:
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise BagError(f'--out {out}: cannot create the directory: {e.strerror}') from None
+        candidates = [target / f'{name}.mcap'] + [target / f'{name}-{i}.mcap'
+                                                  for i in range(2, 100)]
+    for bag in candidates:
+        check_output_path(bag)
+        try:
+            _JOB_LOCKS.append(PathLock(str(bag) + '.job', 'running a main job on'))
+            return bag
+        except BagError:
+            if len(candidates) == 1:
+                raise
+    raise BagError(f'--out {out}: 99 main jobs are writing there')
+
+
+_JOB_LOCKS: list = []
+"""Locks of this process's job outputs (released when the process exits)."""
+
+
 def plan(args) -> Plan:
     """The job's settings and command lines; ValueError / FileNotFoundError on bad input."""
     cfg = load_scenario(args.scenario, {'duration': args.duration} if args.duration else None)
@@ -293,15 +369,20 @@ def plan(args) -> Plan:
     p = Plan(scenario=args.scenario, name=cfg.name, profile=args.profile,
              n_ticks=cfg.n_ticks + 1, duration=cfg.duration, rate=args.rate,
              settings=settings, params_file=params_file, yaml_settings=yaml_settings,
-             bag=Path(args.out) / f'{cfg.name}.mcap')
+             bag=_output(args.out, cfg.name))
     py = sys.executable
+    sim_time = ['-p', 'use_sim_time:=true']
     p.argv['estimator'] = [py, '-m', 'bcmhe_ros.ros.estimator_node', '--ros-args',
-                           '--params-file', str(params_file),
+                           '--params-file', str(params_file), *sim_time,
                            *overrides_args(changed_settings(settings, yaml_settings))]
     p.argv['recorder'] = [py, '-m', 'bcmhe_ros.bag.record', '-o', str(p.bag),
-                          '--stop-after-idle', str(RECORDER_IDLE_S), '--scenario', cfg.name]
+                          '--stop-after-idle', str(RECORDER_IDLE_S), '--scenario', cfg.name,
+                          '--ros-args', *sim_time]
     sim = [py, '-m', 'sim_ros.sim_node', '--ros-args', '-p', f'scenario:={args.scenario}',
-           '-p', f'rate:={ros_literal(args.rate)}', '-p', 'wait_for_subscribers:=3']
+           '-p', f'rate:={ros_literal(args.rate)}', '-p', 'wait_for_subscribers:=3',
+           *sim_time]
+    if args.rate == 0.0:
+        sim += ['-p', 'lockstep:=true']
     if args.duration:
         sim += ['-p', f'duration:={ros_literal(float(args.duration))}']
     if args.seed is not None:
@@ -315,6 +396,7 @@ def plan(args) -> Plan:
 class Outcome:
     children: dict
     problems: list
+    published: dict                              # topic -> messages the sim/estimator sent
     interrupted: bool
     wall_s: float
     marks: dict                                  # phase -> seconds after the start
@@ -339,6 +421,7 @@ def run(p: Plan, timeout_s: float) -> Outcome:
     children: dict[str, Child] = {}
     monitor: Optional[Monitor] = None
     problems: list[str] = []
+    published: dict = {}
     marks = {'started': math.nan, 'sim done': math.nan, 'drained': math.nan}
     interrupted = False
     try:
@@ -353,6 +436,10 @@ def run(p: Plan, timeout_s: float) -> Outcome:
         if children['sim'].proc.returncode != 0:
             problems.append(f'sim exited with status {children["sim"].proc.returncode}')
         problems += monitor.drain(p.n_ticks, p.bag)
+        children['estimator'].stop()
+        published = {**published_counts(children['sim'].stderr(), 'scenario finished:'),
+                     **published_counts(children['estimator'].stderr(), 'published:')}
+        problems += monitor.wait_recorded(published, p.bag)
         marks['drained'] = time.monotonic() - wall0
     except JobFailed as e:
         problems.append(str(e))
@@ -366,7 +453,7 @@ def run(p: Plan, timeout_s: float) -> Outcome:
         if monitor is not None:
             monitor.close()
         signal.signal(signal.SIGTERM, previous_sigterm)
-    return Outcome(children, problems, interrupted, time.monotonic() - wall0, marks)
+    return Outcome(children, problems, published, interrupted, time.monotonic() - wall0, marks)
 
 
 # --- report ---------------------------------------------------------------------------------
@@ -384,8 +471,19 @@ def report(p: Plan, o: Outcome) -> int:
     if recorder_lines:
         print('recorder: ' + recorder_lines[-1])
     result = evaluate_bag(p.bag) if p.bag.is_file() else None
+    if p.bag.is_file():
+        recorded = count_topics(p.bag)
+        print('published: ' + ', '.join(f'{t}={n}' for t, n in o.published.items()))
+        print('recorded:  ' + ', '.join(f'{t}={n}' for t, n in recorded.items()))
+        lost = {t: (recorded.get(t, 0), n) for t, n in o.published.items()
+                if recorded.get(t, 0) != n}
+        problems += [f'{t}: recorded {g} of {n} published' for t, (g, n) in lost.items()]
+        if not o.published:
+            problems.append('no published counts in the sim and estimator logs')
     if result is not None:
         print(format_summary(result))
+        tum = write_tum(p.bag, p.bag.parent / f'{p.bag.stem}_tum')
+        print('trajectories (TUM): ' + ', '.join(str(x) for x in tum.values()))
     if result is None or result['ticks'] == 0:
         problems.append(f'{p.bag} holds no estimates')
     m = o.marks
@@ -396,11 +494,10 @@ def report(p: Plan, o: Outcome) -> int:
     offline = shlex.join(['python', '-m', 'bcmhe_ros.bag.run_bag', str(p.bag)]
                          + (['--profile', p.profile] if p.profile != DEFAULT_PROFILE else []) + hint)
     live = shlex.join(['ros2', 'run', PACKAGE, 'estimator_node', '--ros-args',
-                       '--params-file', 'config/estimator.yaml',
+                       '--params-file', 'config/estimator.yaml', '-p', 'use_sim_time:=true',
                        *overrides_args(changed_settings(p.settings, p.yaml_settings))])
     print(f'replay offline: {offline}')
-    print(f'replay live:    ros2 run {PACKAGE} replay {p.bag} --fast --topics '
-          f'{" ".join(topics.names(topics.SIM_OUTPUTS))}  (with: {live})')
+    print(f'replay live:    ros2 run {PACKAGE} replay {p.bag} --fast  (with: {live})')
     for line in problems:
         print(f'main_job: {line}', file=sys.stderr)
     if o.interrupted:
@@ -422,7 +519,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='sim pacing: 1.0 real time, 0 as fast as possible without loss '
                              '(default: %(default)s)')
     parser.add_argument('--out', default='runs', metavar='DIR',
-                        help='the bag goes to DIR/<scenario>.mcap (default: %(default)s)')
+                        help='the bag goes to DIR/<scenario>.mcap, or DIR/<scenario>-2.mcap, '
+                             '... while another main job writes that one; a path ending in '
+                             '.mcap is used as it is (default: %(default)s)')
     parser.add_argument('--duration', type=float, default=None, metavar='S',
                         help='simulated time [s] (default: the scenario\'s)')
     parser.add_argument('--seed', type=int, default=None,
@@ -442,7 +541,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     try:
         job = plan(args)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:      # BagError is a ValueError
         print(f'main_job: {e}', file=sys.stderr)
         return 2
     return report(job, run(job, args.timeout))

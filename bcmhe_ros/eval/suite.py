@@ -145,6 +145,7 @@ class Estimate:
     tick_s: Optional[np.ndarray] = None                        # (K,) wall time per tick
     total_s: float = 0.0                                       # wall time of the whole method
     extra: dict = field(default_factory=dict)                  # method-specific numbers
+    landmark_track: Optional[list] = None                      # per tick (ids, (n, 2)), if kept
 
 
 @dataclass(frozen=True)
@@ -157,6 +158,8 @@ class Job:
     seed: int
     method: str               # a METHODS key, or "bcmhe:<profile>"
     cov_every: int = DEFAULT_COV_EVERY
+    series: bool = False      # also return the per-tick errors (``per_tick_series``)
+    sample: bool = False      # ... and the trajectories and final map (a figure's sample run)
 
 
 def _dr_inertial(ticks, cfg, job):
@@ -204,17 +207,19 @@ def _batch_lm(use_wheels):
 
 def _bcmhe(ticks, cfg, job):
     name = job.method.split(":", 1)[1]
-    poses, covs, times = [], {}, []
+    poses, covs, times, track = [], {}, [], [] if job.series else None
     t0 = time.perf_counter()
     for tick, e in feed_ticks(ticks, settings_for_scenario(cfg, name, workers=1)):
         poses.append(e.pose.copy())
         covs[tick.k] = np.array(e.pose_covariance, float)
         times.append(e.timing["total"])
+        if track is not None:
+            track.append((e.landmark_ids.copy(), e.landmarks.copy()))
     total = time.perf_counter() - t0
     ids = [int(j) for j in e.landmark_ids]
     return Estimate(np.array(poses), {j: np.array(l, float) for j, l in zip(ids, e.landmarks)},
                     covs, {j: np.array(P, float) for j, P in zip(ids, e.landmark_covariances)},
-                    np.array(times), total, {"profile": name})
+                    np.array(times), total, {"profile": name}, track)
 
 
 @dataclass(frozen=True)
@@ -240,7 +245,8 @@ _COST = {"isam2": 12.0, "isam2_wheels": 10.0, "lm": 4.0, "lm_wheels": 5.0, "bcmh
 
 def label(method: str) -> str:
     if method.startswith("bcmhe:"):
-        return f"BCD-MHE ({method.split(':', 1)[1]})"
+        name = method.split(":", 1)[1]
+        return "batch MHE (P_k,ba)" if name == "batch" else f"BCD-MHE ({name})"
     return METHODS[method].label
 
 
@@ -321,6 +327,32 @@ def score(est: Estimate, truth_poses, truth_landmarks) -> dict:
     return out
 
 
+def per_tick_series(est: Estimate, truth_poses, truth_landmarks, sample: bool = False) -> dict:
+    """Per-tick errors of one run as float32 arrays (K,): ``pos`` ||x_hat - x|| [m],
+    ``heading`` |wrap(theta_hat - theta)| [rad], ``landmark`` mean ||l_hat - l|| over the
+    landmarks in the map at that tick [m] (NaN without a map); with ``sample`` also the true
+    and estimated poses (K, 3) and the final map: ids, estimates, 2x2 covariances, truth."""
+    truth_poses = np.asarray(truth_poses, float)
+    out = {"pos": np.linalg.norm(est.poses[:, :2] - truth_poses[:, :2], axis=1),
+           "heading": np.abs(wrap_angle(est.poses[:, 2] - truth_poses[:, 2])),
+           "landmark": np.full(len(truth_poses), np.nan)}
+    for k, (ids, L) in enumerate(est.landmark_track or ()):
+        if len(ids):
+            true_l = np.stack([truth_landmarks[int(j)] for j in ids])
+            out["landmark"][k] = np.mean(np.linalg.norm(L - true_l, axis=1))
+    out = {k: v.astype(np.float32) for k, v in out.items()}
+    if sample:
+        ids = sorted(est.landmarks)
+        out.update(truth_poses=truth_poses, poses=np.asarray(est.poses, float),
+                   landmark_ids=np.array(ids, dtype=np.int64),
+                   landmarks=np.array([est.landmarks[j] for j in ids]).reshape(-1, 2),
+                   landmark_covariances=np.array(
+                       [est.landmark_covariances.get(j, np.full((2, 2), np.nan))
+                        for j in ids]).reshape(-1, 2, 2),
+                   true_landmarks=np.array([truth_landmarks[j] for j in sorted(truth_landmarks)]))
+    return out
+
+
 def run_job(job: Job) -> dict:
     """One run, scored; never raises (a failure is a record with ok False and its error)."""
     t0 = time.perf_counter()
@@ -334,6 +366,8 @@ def run_job(job: Job) -> dict:
         truth_landmarks = {int(j): sim.landmarks[i] for i, j in enumerate(sim.landmark_ids)}
         est = _method(job.method).run(ticks, cfg, job)
         rec.update(score(est, truth, truth_landmarks), ok=True, error=None)
+        if job.series:
+            rec["series"] = per_tick_series(est, truth, truth_landmarks, job.sample)
     except Exception as e:  # noqa: BLE001  (any failure of one run is recorded, the study goes on)
         rec.update(ok=False, error=f"{type(e).__name__}: {' '.join(str(e).split())}"[:500],
                    traceback=traceback.format_exc()[-2000:])

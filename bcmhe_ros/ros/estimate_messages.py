@@ -12,7 +12,11 @@
   ``/bcmhe/path`` of the poses so far, stamped at ``est``, and the ``/bcmhe/landmarks`` array,
   whose first message after start begins with one DELETEALL (``docs/design.md`` S8).
 * ``diagnostics(...)`` is the status ``<node>: inputs and ticks`` with the assembler's
-  counters, the output counters and the tick latencies (``est.timing['total']``, wall time).
+  counters (including ``estimator_restored`` / ``estimator_failed``: ticks the estimator's guard
+  undid), the output counters, the backlog (``backlog_ticks``: bearing frames received but not
+  yet run, ``pending_*``), the estimator's compute time per tick (``tick_latency_*``,
+  ``est.timing['total']``) and, from the live node (``extra_values``), reception-to-publication
+  latency, queueing delay and marker cost, all wall time.
 
 Topics, types and QoS: ``ros.topics.ESTIMATOR_OUTPUTS``; messages: ``ros.conversions``.
 """
@@ -54,6 +58,8 @@ class EstimateOutputs:
         self.latency_s = collections.deque(maxlen=LATENCY_WINDOW)
         self.path = collections.deque(maxlen=path_max_length or None)
         self._markers_reset = True            # DELETEALL in the first array after start
+        self.extra_values: Optional[Callable[[], dict]] = None
+        """More key/values for the status (the live node's end-to-end latencies)."""
 
     def add(self, estimates: Iterable, on_nonfinite: Optional[Callable] = None
             ) -> tuple[list[PoseWithCovarianceStamped], object]:
@@ -95,13 +101,16 @@ class EstimateOutputs:
             'landmarks_seen': int(est.seen_ids.size) if est is not None else 0,
             'landmarks_known': int(est.landmark_ids.size) if est is not None else 0,
             'next_tick_stamp_ns': a.next_stamp_ns if a.next_stamp_ns is not None else 'none',
+            'backlog_ticks': a.backlog_ticks(),
         }
+        if self.extra_values is not None:
+            values.update(self.extra_values())
         values.update({f'pending_{k}': v for k, v in a.pending().items()})
         values.update(a.counters)
         values.update(self.counters)
         problems = dict(a.problems())
-        if self.counters['estimates_nonfinite']:
-            problems['estimates_nonfinite'] = self.counters['estimates_nonfinite']
+        problems.update({k: v for k, v in self.counters.items()
+                         if v and k not in ('estimates_published',)})
         if problems:
             return 'WARN', 'input problems: ' + ', '.join(f'{k}={v}' for k, v in
                                                          problems.items()), values

@@ -54,11 +54,18 @@ NODE_PARAMETERS = (
                   'every tick; T > 0 = at most every T s (wall time), which keeps a node fed '
                   'faster than real time from spending its time on markers.',
                   _finite_at_least(0.0, False), '>= 0'),
+    NodeParameter('visualization_budget', 0.2, 'When the node is behind (a message waited '
+                  'longer than dt_vis in the queue, or bearing frames wait), bcmhe/path and '
+                  'bcmhe/landmarks take at most this fraction of wall time; the newest estimate '
+                  'is drawn once the budget allows (a 20,000-landmark map is a 9 MB array).',
+                  lambda v: math.isfinite(v) and 0.0 < v <= 1.0, '> 0 and <= 1'),
     NodeParameter('diagnostics_period', 1.0, 'Period of /diagnostics [s, wall time].',
                   _finite_at_least(0.0, True), '> 0'),
     NodeParameter('stall_timeout', 2.0, 'If no tick completes for this long [s, wall] while '
-                  'bearing frames wait, the missing data is given up for lost and the waiting '
-                  'ticks run (TickAssembler.flush); 0 = wait forever.',
+                  'bearing frames wait and the streams it waits for delivered nothing for this '
+                  'long, confirmed at the next diagnostics period (queued messages are taken '
+                  'first), the missing data is given up for lost and the waiting ticks run '
+                  '(TickAssembler.flush); 0 = wait forever.',
                   _finite_at_least(0.0, False), '>= 0'),
 )
 NODE_DEFAULTS = {p.name: p.default for p in NODE_PARAMETERS}

@@ -21,12 +21,12 @@ sample is a gap that must be filled, a lost inertial delta or bearing frame degr
 so reliable + keep_all; volatile because an estimator that joins late cannot use old data."""
 
 CLOCK = QoSProfile(
-    reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10,
-    durability=DurabilityPolicy.VOLATILE)
-"""/clock: only the newest time matters, so keep_last. Reliable because a reliable writer
-matches every reader: rclpy's TimeSource subscribes best_effort depth 1, rclcpp's ClockQoS is
-best_effort too, and `ros2 topic echo` / tools may subscribe reliable. Depth 10 (the ROS
-default) so a short stall of a reliable reader never blocks the simulator."""
+    reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
+    depth=_KEEP_ALL_DEPTH, durability=DurabilityPolicy.VOLATILE)
+"""/clock: reliable because a reliable writer matches every reader (rclpy's TimeSource and
+rclcpp's ClockQoS subscribe best_effort depth 1; `ros2 topic echo` and recorders subscribe
+reliable). Keep_all so a recorder gets every tick of the clock (a keep_last writer overwrote
+unacknowledged ticks when the simulator ran ahead); best-effort readers never hold it back."""
 
 GROUND_TRUTH_POSE = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
@@ -48,11 +48,19 @@ tick), so reliable + keep_all."""
 
 LATEST_STATE = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
-    durability=DurabilityPolicy.VOLATILE)
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 """/bcmhe/path, /bcmhe/landmarks: each message supersedes the previous one (the whole path,
-the whole map), so only the newest matters; reliable so large messages arrive whole."""
+the whole map), so only the newest matters; reliable so large messages arrive whole;
+transient_local ("latched", like nav2's /map) so RViz or Foxglove started after the run still
+gets the last map and path. Volatile subscribers match it too."""
 
 DIAGNOSTICS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10,
     durability=DurabilityPolicy.VOLATILE)
 """/diagnostics: the diagnostic_aggregator / rqt_robot_monitor convention (reliable, depth 10)."""
+
+TF = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
+    depth=_KEEP_ALL_DEPTH, durability=DurabilityPolicy.VOLATILE)
+"""/tf: tf2_ros listeners subscribe reliable, volatile, depth 100; one transform per tick, so
+keep_all costs nothing and a recorder gets every one."""

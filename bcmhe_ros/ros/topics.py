@@ -2,8 +2,8 @@
 
 Nodes create their publishers and subscriptions from this table (``relative`` names, so
 namespaces and ``--ros-args -r`` remapping apply; ``/clock`` and ``/diagnostics`` are absolute
-by convention); the recorder, the replayer, ``run_bag``, the bag evaluation and the main job
-take their topic lists from it. The README's topic table documents the same rows.
+by convention, as is ``/tf``); the recorder, the replayer, ``run_bag``, the bag evaluation
+and the main job take their topic lists from it. The README's topic table documents the same rows.
 Node names of the package's executables are here too: they are part of the graph's interface.
 """
 from __future__ import annotations
@@ -29,13 +29,14 @@ class Topic:
     name: str
     type: str                      # 'pkg/msg/Type'
     qos: QoSProfile
-    role: str                      # 'measurement', 'clock', 'ground_truth' or 'estimate'
+    role: str                      # measurement, clock, ground_truth, estimate or transform
     stream: Optional[str] = None   # the TickAssembler stream a measurement topic feeds
 
     @property
     def relative(self) -> str:
-        """The name a node uses (relative, except the absolute /clock and /diagnostics)."""
-        return self.name if self.name in ('/clock', '/diagnostics') else self.name.lstrip('/')
+        """The name a node uses (relative, except the absolute /clock, /diagnostics, /tf)."""
+        absolute = ('/clock', '/diagnostics', '/tf')
+        return self.name if self.name in absolute else self.name.lstrip('/')
 
     @property
     def msg_class(self) -> type:
@@ -61,14 +62,26 @@ ESTIMATE_LANDMARKS = Topic('/bcmhe/landmarks', 'visualization_msgs/msg/MarkerArr
                            qos.LATEST_STATE, 'estimate')
 DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', qos.DIAGNOSTICS,
                     'estimate')
+TF = Topic('/tf', 'tf2_msgs/msg/TFMessage', qos.TF, 'transform')
+"""map -> base_link (estimate) and map -> base_link_truth (simulator), published only where
+tf2_msgs imports (``ros.transforms``); bags get it either way (``bag.tf_bag``)."""
+
+ESTIMATE_CHILD_FRAME = 'base_link'
+"""Child frame of the estimator's map -> base_link transform (its ``base_frame``)."""
+TRUTH_CHILD_FRAME = 'base_link_truth'
+"""Child frame of the simulator's true map -> base_link_truth transform."""
 
 TOPICS = (WHEEL_SPEEDS, INERTIAL_DELTA, BEARINGS, CLOCK, GROUND_TRUTH_POSE,
-          GROUND_TRUTH_LANDMARKS, ESTIMATE_POSE, ESTIMATE_PATH, ESTIMATE_LANDMARKS, DIAGNOSTICS)
+          GROUND_TRUTH_LANDMARKS, ESTIMATE_POSE, ESTIMATE_PATH, ESTIMATE_LANDMARKS, DIAGNOSTICS,
+          TF)
 """Every topic, in the order of the README table."""
 MEASUREMENTS = (WHEEL_SPEEDS, INERTIAL_DELTA, BEARINGS)
 GROUND_TRUTH = (GROUND_TRUTH_POSE, GROUND_TRUTH_LANDMARKS)
 SIM_OUTPUTS = (*MEASUREMENTS, CLOCK, *GROUND_TRUTH)
-"""What sim_node publishes (and replay republishes by default)."""
+"""What sim_node publishes (besides /tf where tf2_msgs imports)."""
+REPLAY_DEFAULT = (*MEASUREMENTS, CLOCK)
+"""What replay republishes unless told otherwise: the estimator's inputs and the clock, never
+a bag's old estimates."""
 ESTIMATOR_OUTPUTS = (ESTIMATE_POSE, ESTIMATE_PATH, ESTIMATE_LANDMARKS, DIAGNOSTICS)
 BY_NAME = {t.name: t for t in TOPICS}
 

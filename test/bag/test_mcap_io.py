@@ -189,7 +189,10 @@ def test_metadata_record_and_close_idempotent(tmp_path):
     w.close()
     with pytest.raises(ValueError):
         w.write('/clock', clock(0), 6)
-    assert read_metadata(path) == {'bcmhe_ros': {'scenario': 'loop', 'seed': '3'}}
+    meta = read_metadata(path)
+    assert meta['bcmhe_ros'] == {'scenario': 'loop', 'seed': '3'}
+    assert set(meta) == {'bcmhe_ros', 'rosbag2'}          # rosbag2's own record, at close
+    assert 'message_count: 1\n' in meta['rosbag2']['serialized_metadata']
 
 
 # ------------------------------------------------------------------------------------------

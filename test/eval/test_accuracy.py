@@ -12,6 +12,7 @@ import functools
 import numpy as np
 import pytest
 
+from bcmhe_ros.core.window_landmarks import BLOCK, PARALLEL_MIN_BLOCKS
 from bcmhe_ros.eval.evaluation import run_scenario, run_ticks, settings_for_scenario
 from bcmhe_ros.eval.feed import feed_ticks
 from bcmhe_ros.eval.suite import resolve_scenario
@@ -162,16 +163,18 @@ def test_smoothed_window_variant_changes_the_landmark_inputs_and_stays_accurate(
 
 
 def test_dense_run_is_bit_identical_for_1_2_3_workers():
-    """~300 landmarks seen per tick (three blocks of the parallel landmark work): every
-    estimate of a whole run equal bit for bit whatever the number of workers."""
+    """~1100 landmarks seen per tick (the landmark work runs over the workers from
+    PARALLEL_MIN_BLOCKS blocks): every estimate of a whole run equal bit for bit whatever the
+    number of workers."""
     cfg = load_scenario(resolve_scenario("dense"),
-                        overrides={"landmarks.count": 1560, "duration": 3.0})
+                        overrides={"landmarks.count": 5800, "duration": 2.5})
     ticks = Simulator(cfg, seed=2).run()
-    assert np.mean([t.bearings.ids.size for t in ticks]) > 256
+    assert np.mean([t.bearings.ids.size for t in ticks]) > BLOCK * PARALLEL_MIN_BLOCKS
     runs = []
     for workers in (1, 2, 3):
         runs.append([(e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances)
-                     for _, e in feed_ticks(ticks, settings_for_scenario(cfg, workers=workers))])
+                     for _, e in feed_ticks(ticks, settings_for_scenario(
+                         cfg, workers=workers, max_frame_points=10 ** 6))])
     assert len(runs[0]) == len(ticks)
     for other in runs[1:]:
         for x, y in zip(runs[0], other):

@@ -23,7 +23,8 @@ from visualization_msgs.msg import Marker
 
 from bcmhe_ros.bag import run_bag
 from bcmhe_ros.bag.evaluate import evaluate_bag, format_summary
-from bcmhe_ros.bag.mcap_io import read_messages, read_qos, read_raw_messages, topics_and_types
+from bcmhe_ros.bag.mcap_io import (live_path, read_messages, read_qos, read_raw_messages,
+                                   topics_and_types)
 from bcmhe_ros.bag.replay import Replayer
 from bcmhe_ros.eval.evaluation import settings_for_scenario
 from bcmhe_ros.ros import topics
@@ -72,6 +73,7 @@ def test_main_job_end_to_end(live_run):
     bag, stdout, stderr, status = live_run
     assert status == 0, f'{stdout}\n{stderr}'
     assert 'Traceback' not in stderr, stderr
+    assert 'Failed to publish log message to rosout' not in stderr, stderr
     result = evaluate_bag(bag)
     assert format_summary(result) in stdout
     assert f'bag: {bag}' in stdout and 'bcmhe_ros.bag.run_bag' in stdout
@@ -186,9 +188,9 @@ def test_console_scripts_exchange_and_exit_cleanly_on_sigint(tmp_path):
                                     stderr=subprocess.PIPE, text=True)
              for name, a in argv.items()}
 
-    def poses_on_disk() -> int:          # the recorder flushes at least every second
+    def poses_on_disk() -> int:          # the recorder flushes at least every second, to bag.part until it closes
         try:
-            return sum(1 for _ in read_raw_messages(bag, ['/bcmhe/pose']))
+            return sum(1 for _ in read_raw_messages(live_path(bag), ['/bcmhe/pose']))
         except (OSError, ValueError):
             return 0
 
@@ -216,6 +218,7 @@ def test_console_scripts_exchange_and_exit_cleanly_on_sigint(tmp_path):
         stdout, stderr = outputs[name]
         assert proc.returncode == 0, f'{name}: {proc.returncode}\n{stderr}'
         assert 'Traceback' not in stderr, f'{name}:\n{stderr}'
+        assert 'Failed to publish log message to rosout' not in stderr, f'{name}:\n{stderr}'
     with open(bag, 'rb') as f:
         assert make_reader(f).get_summary() is not None
     counts = {t: 0 for t in (*MEASUREMENTS, '/bcmhe/pose', '/ground_truth/pose')}
@@ -224,3 +227,147 @@ def test_console_scripts_exchange_and_exit_cleanly_on_sigint(tmp_path):
     assert counts['/bcmhe/pose'] >= 5 and all(counts.values()), counts
     assert 'stopped: SIGINT' in outputs['record'][0]
     assert 'stopping after' in outputs['estimator'][1]
+
+
+# --- what a ROS user gets from the main job's bag ---------------------------------------------
+DT_VIS_NS = 100_000_000           # one tick
+_DECODED_STAMP = {'/clock': lambda m: m.clock, '/tf': lambda m: m.transforms[0].header.stamp,
+                  '/bcmhe/landmarks': lambda m: m.markers[-1].header.stamp}
+
+
+def _decoded(bag):
+    """topic -> [(log_time, stamp)] of every message, decoded by mcap_ros2 from the schemas."""
+    from mcap_ros2.decoder import DecoderFactory
+    out = {}
+    with open(bag, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, channel, message, msg in reader.iter_decoded_messages():
+            t = _DECODED_STAMP.get(channel.topic, lambda m: m.header.stamp)(msg)
+            out.setdefault(channel.topic, []).append(
+                (message.log_time, t.sec * 10**9 + t.nanosec))
+    return out
+
+
+def _published(stdout: str) -> dict:
+    (line,) = [x for x in stdout.splitlines() if x.startswith('published: ')]
+    return {t: int(n) for t, n in (kv.split('=') for kv in line[len('published: '):].split(', '))}
+
+
+def test_every_published_message_is_recorded(live_run):
+    bag, stdout, _stderr, status = live_run
+    assert status == 0
+    published = _published(stdout)
+    counts = {}
+    for topic, *_ in read_raw_messages(bag):
+        counts[topic] = counts.get(topic, 0) + 1
+    expected_topics = topics.names((*topics.SIM_OUTPUTS, *topics.ESTIMATOR_OUTPUTS))
+    assert set(expected_topics) <= set(published), published
+    for topic, n in published.items():
+        assert counts.get(topic) == n, (topic, counts.get(topic), n)
+    # The numbers themselves: 3 s at 100 Hz / 10 Hz, a clock per odometry stamp, one map.
+    assert published['/wheel_speeds'] == 300 and published['/bearings'] == N_TICKS
+    assert published['/clock'] == 301 and published['/ground_truth/landmarks'] == 1
+    assert published['/bcmhe/pose'] == published['/bcmhe/landmarks'] == N_TICKS
+    # /tf written by the recorder from the poses (tf2_msgs is not installed here).
+    assert counts['/tf'] == 2 * N_TICKS
+
+
+def test_log_time_spans_equal_sim_time_spans(live_run):
+    bag = live_run[0]
+    decoded = _decoded(bag)
+    assert set(topics.names((*topics.SIM_OUTPUTS, *topics.ESTIMATOR_OUTPUTS, topics.TF))) \
+        <= set(decoded)
+    for topic, rows in decoded.items():
+        logs, stamps = [r[0] for r in rows], [r[1] for r in rows]
+        log_span, sim_span = max(logs) - min(logs), max(stamps) - min(stamps)
+        assert abs(log_span - sim_span) <= DT_VIS_NS, (topic, log_span, sim_span)
+        # ... and no message is logged far from its own stamp (a wall-clock recorder of the
+        # as-fast-as-possible sim compressed 76 s into 3 s; under load the recorder's /clock
+        # lags its other topics by up to ~0.3 s, measured on the 76 s run).
+        assert max(abs(a - b) for a, b in rows) <= 10 * DT_VIS_NS, topic
+    assert max(s for _l, s in decoded['/bcmhe/pose']) == (N_TICKS - 1) * DT_VIS_NS
+
+
+def test_bag_tf_decodes_with_rosbags(live_run):
+    from rosbags.typesys import Stores, get_typestore
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    bag = live_run[0]
+    poses = {stamp_ns(m): m.pose.pose.position for _t, _ty, m, _l, _p in
+             read_messages(bag, ['/bcmhe/pose'])}
+    frames = {}
+    for _topic, type_name, data, _log, _pub in read_raw_messages(bag, ['/tf']):
+        assert type_name == 'tf2_msgs/msg/TFMessage'
+        (t,) = typestore.deserialize_cdr(data, type_name).transforms
+        frames[t.child_frame_id] = frames.get(t.child_frame_id, 0) + 1
+        if t.child_frame_id == 'base_link':
+            stamp = t.header.stamp.sec * 10**9 + t.header.stamp.nanosec
+            assert t.transform.translation.x == poses[stamp].x
+    assert frames == {'base_link': N_TICKS, 'base_link_truth': N_TICKS}
+
+
+def test_bag_has_rosbag2_metadata_and_tum_files(live_run):
+    import yaml
+    from bcmhe_ros.bag.mcap_io import read_metadata
+    from bcmhe_ros.bag.tum import read_tum
+    bag, stdout, _stderr, _status = live_run
+    meta = yaml.safe_load(read_metadata(bag)['rosbag2']['serialized_metadata'])
+    counts = {}
+    logs = []
+    for topic, _ty, _d, log, _p in read_raw_messages(bag):
+        counts[topic] = counts.get(topic, 0) + 1
+        logs.append(log)
+    assert meta['ros_distro'] == 'jazzy' and meta['message_count'] == sum(counts.values())
+    assert {t['topic_metadata']['name']: t['message_count']
+            for t in meta['topics_with_message_count']} == counts
+    assert meta['duration']['nanoseconds'] == max(logs) - min(logs) >= (N_TICKS - 1) * DT_VIS_NS
+    tum = bag.parent / 'circle_tum'
+    assert str(tum / 'estimate.tum') in stdout
+    rows = read_tum(tum / 'estimate.tum')
+    msgs = [m for _t, _ty, m, _l, _p in read_messages(bag, ['/bcmhe/pose'])]
+    assert [(r[0], r[1], r[2]) for r in rows] == \
+        [(stamp_ns(m), m.pose.pose.position.x, m.pose.pose.position.y) for m in msgs]
+    assert len(read_tum(tum / 'ground_truth.tum')) == N_TICKS
+    # The printed live-replay command replays measurements and /clock only (replay's default).
+    (line,) = [x for x in stdout.splitlines() if x.startswith('replay live:')]
+    assert '--topics' not in line and 'use_sim_time:=true' in line
+
+
+def test_replay_at_rate_1_loses_no_sample(live_run, context):
+    """``replay`` paced by the bag's (simulated) log times into estimator_node: every sample
+    arrives, no odometry gap, every tick estimated."""
+    bag = live_run[0]
+    settings = settings_for_scenario(load_scenario('circle'))
+    est = EstimatorNode(context=context, parameter_overrides=settings_parameters(settings))
+    replayer = Replayer(str(bag), topics=list(topics.names(topics.REPLAY_DEFAULT)), rate=1.0,
+                        wait_for_subscribers=1, context=context)
+    assert set(replayer.topics) == set(topics.names(topics.REPLAY_DEFAULT))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(est)
+    elapsed = []
+
+    def play():
+        t0 = time.monotonic()
+        replayer.run()
+        replayer.finish()
+        elapsed.append(time.monotonic() - t0)
+
+    thread = threading.Thread(target=play, daemon=True)
+    try:
+        thread.start()
+        deadline = time.monotonic() + 60
+        while thread.is_alive() or est.assembler.counters['ticks'] < N_TICKS:
+            assert time.monotonic() < deadline, est.assembler.counters
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        thread.join(timeout=30)
+        executor.shutdown()
+        for node in (replayer, est):
+            node.destroy_node()
+    c = est.assembler.counters
+    print(f'replay --rate 1.0: {elapsed} s, counters {c}')
+    assert replayer.counts['/wheel_speeds'] == 300 and replayer.counts['/clock'] == 301
+    assert c['wheel_speeds_received'] == 300 and c['bearings_received'] == N_TICKS
+    assert c['inertial_received'] == N_TICKS - 1
+    assert c['ticks'] == N_TICKS and c['odometry_gaps'] == 0
+    assert dict(est.assembler.problems()) == {}
+    assert 2.9 <= elapsed[0] - replayer.settle_s <= 3.0 + 3.5   # paced: 3 s of sim time

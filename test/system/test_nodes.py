@@ -196,3 +196,53 @@ def test_estimator_survives_bad_input(context):
     for key in ('tick_latency_last_ms', 'tick_latency_p50_ms', 'tick_latency_max_ms',
                 'landmarks_seen', 'landmarks_known', 'wheel_speeds_received'):
         assert key in d
+
+
+def test_sim_waits_for_a_late_estimator_and_the_map_is_latched(context):
+    """sim_node with its default parameters waits for the estimator started after it (nothing
+    is lost at start-up), and a transient-local subscriber created after the run gets the last
+    map and path (latched, like nav2's /map)."""
+    from rclpy.qos import DurabilityPolicy
+
+    cfg = load_scenario('circle', {'duration': 1.0})
+    n = cfg.n_ticks + 1
+    sim = SimNode(context=context, parameter_overrides=[
+        Parameter('duration', value=1.0), Parameter('rate', value=0.0)])  # default wait: 1
+    assert sim.params['wait_for_subscribers'] == 1
+    sim_executor = SingleThreadedExecutor(context=context)
+    sim_executor.add_node(sim)
+    summary = {}
+    thread = threading.Thread(target=lambda: summary.update(sim.run(sim_executor)), daemon=True)
+    thread.start()
+    time.sleep(0.5)          # the user starts the estimator a moment after the simulator
+    assert sim.published['/wheel_speeds'] == 0, 'published before anyone subscribed'
+    est = EstimatorNode(context=context, parameter_overrides=settings_parameters(
+        settings_for_scenario(cfg)))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(est)
+    late = Node('late_viewer', context=context)
+    got = {'markers': [], 'path': []}
+    try:
+        spin_until(executor, lambda: not thread.is_alive()
+                   and est.assembler.counters['ticks'] == n, 60.0, f'{n} ticks')
+        executor.add_node(late)
+        for t, key in ((topics.ESTIMATE_LANDMARKS, 'markers'), (topics.ESTIMATE_PATH, 'path')):
+            assert t.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+            late.create_subscription(t.msg_class, t.relative, got[key].append, t.qos)
+        spin_until(executor, lambda: got['markers'] and got['path'], 10.0, 'the latched map')
+        counters = dict(est.assembler.counters)
+        last_pose_stamp = est.outputs.path[-1].header.stamp
+    finally:
+        thread.join(timeout=30.0)
+        sim_executor.shutdown()
+        executor.shutdown()
+        for node in (sim, late, est):
+            node.destroy_node()
+    assert summary['completed'] and summary['/wheel_speeds'] == 100
+    assert counters['wheel_speeds_received'] == 100 and counters['bearings_received'] == n
+    assert counters['inertial_received'] == n - 1
+    assert dict((k, v) for k, v in counters.items() if k.endswith('before_start')) == \
+        {k: 0 for k in counters if k.endswith('before_start')}
+    assert len(got['markers']) == len(got['path']) == 1          # the last one only
+    assert got['markers'][0].markers[-1].header.stamp == last_pose_stamp
+    assert len(got['path'][0].poses) == n and got['path'][0].header.stamp == last_pose_stamp

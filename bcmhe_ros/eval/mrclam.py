@@ -1,0 +1,226 @@
+"""Real data: the UTIAS MRCLAM runs through ``import_mrclam`` and ``run_bag``, scored.
+
+    python -m bcmhe_ros.eval.mrclam calibrate BAG.mcap            # USES GROUND TRUTH
+    python -m bcmhe_ros.eval.mrclam run DIR --robots 1 2 3 4 5 [--params-file YAML] [-p k:=v]
+
+``calibrate`` is **calibration only and uses the ground truth** (never part of the estimator):
+from an imported bag it estimates
+
+* R_vis: the mean square of the angle between y and h(z_true, l_true) (``core.models.bearing``
+  through ``Models.h_jac_batch``) over every bearing whose tick has a true pose, leaving out
+  the gross outliers (more than :data:`OUTLIER_SIGMAS` robust standard deviations, 1.4826 x
+  the median absolute angle; counted and printed): a small angle error delta moves the unit
+  vector by delta across the ray, so both components get that variance;
+* Q_odo: the wheel-speed variances q whose increment covariance Sigma(q) = sum_i G_i diag(q)
+  G_i^T (``Models.wheel_links``, CasADi AD; linear in q) best matches, in least squares over
+  the 3 x 3 entries, the outer products r r^T of the residuals r = z_true,k+1 - f_dis(z_true,k,
+  omega_k) of every period with truth at both ends,
+
+and prints them as a params-file snippet for ``run_bag --params-file``.
+
+``run`` imports each robot (``import_mrclam``), runs ``run_bag`` and scores the estimates against
+the ground truth of the bag: position RMSE, heading RMSE, final landmark error (mean over the
+mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-tick latency
+p50 / p99; beside wheel dead reckoning (the bag's wheel speeds through f_dis from the known
+initial pose, gaps held as the estimator holds them).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..bag import run_bag
+from ..bag.evaluate import evaluate_bag
+from ..bag.import_mrclam import format_report, import_mrclam
+from ..bag.mcap_io import read_messages
+from ..core.angles import wrap_angle
+from ..core.models import Models
+from ..core.settings import EstimatorSettings
+from ..ros import conversions as conv
+from ..ros import topics
+from ..ros.parameters import build_settings, ros_literal
+
+OUTLIER_SIGMAS = 6.0
+
+
+def read_bag(path: str, settings: EstimatorSettings) -> dict:
+    """Per tick of an imported bag: stamps, wheel speeds (m, 2) (gaps held), bearings, truth."""
+    dt_odo_ns = int(round(settings.dt_odo * 1e9))
+    m = settings.m
+    wheels, frames, truth, landmarks = {}, {}, {}, None
+    for topic, _t, msg, _l, _p in read_messages(path, [
+            topics.WHEEL_SPEEDS.name, topics.BEARINGS.name, *topics.names(topics.GROUND_TRUTH)]):
+        if topic == topics.WHEEL_SPEEDS.name:
+            rec = conv.wheel_speeds_from_msg(msg)
+            wheels[rec.stamp_ns] = rec.omega
+        elif topic == topics.BEARINGS.name:
+            rec = conv.bearings_from_msg(msg)
+            frames[rec.stamp_ns] = (rec.ids, rec.bearings)
+        elif topic == topics.GROUND_TRUTH_POSE.name:
+            truth[conv.time_to_ns(msg.header.stamp)] = conv.pose_from_msg(msg)[1]
+        else:
+            landmarks = dict(zip(*(a.tolist() for a in conv.cloud_to_points(msg))))
+    stamps = sorted(frames)
+    W, hold = [], np.zeros(2)
+    for t_prev in stamps[:-1]:
+        period = np.empty((m, 2))
+        for i in range(m):
+            hold = wheels.get(t_prev + i * dt_odo_ns, hold)
+            period[i] = hold
+        W.append(period)
+    return {'stamps': stamps, 'W': np.array(W).reshape(-1, m, 2), 'frames': frames,
+            'truth': truth, 'landmarks': landmarks or {}}
+
+
+def dead_reckoning(data: dict, settings: EstimatorSettings) -> np.ndarray:
+    """(K+1, 3) poses of the wheel odometry alone through f_dis from z_0."""
+    models = Models(settings.robot, settings.dt_odo, settings.m, settings.compile_functions)
+    Z = [np.asarray(settings.initial_pose, float)]
+    for W in data['W']:
+        Z.append(models.f_dis_np(Z[-1], W))
+    return np.array(Z)
+
+
+def calibrate(path: str, settings: EstimatorSettings) -> dict:
+    """R_vis, Q_odo and landmark-initialisation values from a bag and ITS GROUND TRUTH."""
+    data = read_bag(path, settings)
+    models = Models(settings.robot, settings.dt_odo, settings.m, settings.compile_functions)
+    stamps, truth, lm = data['stamps'], data['truth'], data['landmarks']
+    Zs, Ls, Ys = [], [], []
+    for t in stamps:
+        ids, Y = data['frames'][t]
+        if t not in truth:
+            continue
+        for j, y in zip(ids.tolist(), Y):
+            if j in lm:
+                Zs.append(truth[t]), Ls.append(lm[j]), Ys.append(y)
+    h = np.asarray(models.h_jac_batch(np.array(Zs), np.array(Ls))[0]).reshape(-1, 2)
+    Y = np.array(Ys)
+    angle = wrap_angle(np.arctan2(Y[:, 1], Y[:, 0]) - np.arctan2(h[:, 1], h[:, 0]))
+    robust = 1.4826 * np.median(np.abs(angle))
+    inlier = np.abs(angle) <= OUTLIER_SIGMAS * robust
+    var = float(np.mean(angle[inlier] ** 2))
+    pairs = [k for k in range(len(stamps) - 1) if stamps[k] in truth and stamps[k + 1] in truth]
+    Z0 = np.array([truth[stamps[k]] for k in pairs])
+    Z1 = np.array([truth[stamps[k + 1]] for k in pairs])
+    Ws = data['W'][pairs]
+    zm, _F, S_r = models.wheel_links(Z0, Ws, np.diag([1.0, 0.0]))
+    _zm, _F, S_l = models.wheel_links(Z0, Ws, np.diag([0.0, 1.0]))
+    r = Z1 - zm
+    r[:, 2] = wrap_angle(r[:, 2])
+    outer = np.einsum('ni,nj->nij', r, r).reshape(len(r), -1)
+    basis = np.stack([S_r.reshape(len(r), -1), S_l.reshape(len(r), -1)], axis=-1)
+    A = basis.reshape(-1, 2)
+    q_odo, *_ = np.linalg.lstsq(A, outer.reshape(-1), rcond=None)
+    return {'r_vis': (var, var), 'q_odo': tuple(float(max(x, 1e-6)) for x in q_odo),
+            'bearings': int(angle.size), 'outliers': int(np.count_nonzero(~inlier)),
+            'worst_outlier_rad': float(np.max(np.abs(angle))), 'periods': len(r)}
+
+
+def params_snippet(values: dict) -> str:
+    lines = ['# from bcmhe_ros.eval.mrclam calibrate: estimated against the GROUND TRUTH',
+             '# (calibration only; the estimator never sees ground truth)',
+             'bcmhe_estimator:', '  ros__parameters:']
+    for k in ('r_vis', 'q_odo'):
+        lines.append(f'    {k}: {ros_literal(values[k])}')
+    return '\n'.join(lines)
+
+
+def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> dict:
+    """RMSE, heading RMSE, final landmark error, ANEES of the estimates; dead reckoning."""
+    est = {}
+    for _topic, _t, msg, _l, _p in read_messages(estimates_path, [topics.ESTIMATE_POSE.name]):
+        stamp, pose = conv.pose_from_msg(msg)
+        est[stamp] = (pose, conv.pose_covariance_from_msg(msg))
+    truth = bag_data['truth']
+    paired = [t for t in sorted(est) if t in truth]
+    E = np.array([est[t][0] for t in paired])
+    T = np.array([truth[t] for t in paired])
+    d = E - T
+    d[:, 2] = wrap_angle(d[:, 2])
+    P = np.array([est[t][1] for t in paired])
+    nees = np.einsum('ni,ni->n', d, np.linalg.solve(P, d[..., None])[..., 0])
+    spd = bool(np.all(np.linalg.eigvalsh(0.5 * (P + np.swapaxes(P, 1, 2)))[:, 0] > 0))
+    dr = dead_reckoning(bag_data, settings)
+    index = {t: k for k, t in enumerate(bag_data['stamps'])}
+    D = np.array([dr[index[t]] for t in paired]) - T
+    D[:, 2] = wrap_angle(D[:, 2])
+    summary = evaluate_bag(estimates_path)
+    return {'ticks': len(paired),
+            'position_rmse_m': float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
+            'heading_rmse_rad': float(np.sqrt(np.mean(d[:, 2] ** 2))),
+            'final_landmark_error_m': summary['final_landmark_error_m'],
+            'landmarks_scored': summary['landmarks_scored'],
+            'anees': float(np.mean(nees)), 'spd': spd,
+            'dr_position_rmse_m': float(np.sqrt(np.mean(np.sum(D[:, :2] ** 2, axis=1)))),
+            'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2)))}
+
+
+def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
+              overrides: Sequence[str], duration: float = 0.0) -> dict:
+    bag = os.path.join(out_dir, f'mrclam_r{robot}.mcap')
+    report = import_mrclam(directory, robot, bag, duration=duration)
+    print(format_report(report), file=sys.stderr)
+    recorded = run_bag.recorded_settings(bag)
+    settings, node, _unknown = build_settings(
+        params_file, None, [*(f'{k}:={ros_literal(v)}' for k, v in recorded.items()),
+                            *overrides])
+    estimates = run_bag.default_output(bag)
+    result = run_bag.run(bag, estimates, settings, node, with_latency=True)
+    out = score(estimates, read_bag(bag, settings), settings)
+    out.update(robot=robot, latency_p50_ms=result['latency_p50_ms'],
+               latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
+    return out
+
+
+def format_table(rows: list) -> str:
+    lines = ['| robot | ticks | pos RMSE [m] | heading RMSE [rad] | final landmark [m] | ANEES | '
+             'SPD | p50 / p99 [ms] | wheel DR pos RMSE [m] | wheel DR heading RMSE [rad] | '
+             'ours / DR |', '|' + '---|' * 11]
+    for r in rows:
+        lines.append(f'| {r["robot"]} | {r["ticks"]} | {r["position_rmse_m"]:.3f} | '
+                     f'{r["heading_rmse_rad"]:.3f} | {r["final_landmark_error_m"]:.3f} | '
+                     f'{r["anees"]:.3g} | {"yes" if r["spd"] else "no"} | '
+                     f'{r["latency_p50_ms"]:.2f} / {r["latency_p99_ms"]:.2f} | '
+                     f'{r["dr_position_rmse_m"]:.3f} | {r["dr_heading_rmse_rad"]:.3f} | '
+                     f'{r["position_rmse_m"] / r["dr_position_rmse_m"]:.2f} |')
+    return '\n'.join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog='mrclam', description=__doc__.split('\n\n')[0])
+    sub = parser.add_subparsers(dest='command', required=True)
+    cal = sub.add_parser('calibrate', help='R_vis, Q_odo from a bag AGAINST ITS GROUND TRUTH '
+                                           '(calibration only)')
+    cal.add_argument('bag')
+    run = sub.add_parser('run', help='import, run_bag and score robots of a run')
+    run.add_argument('directory')
+    run.add_argument('--robots', type=int, nargs='+', default=[1, 2, 3, 4, 5])
+    run.add_argument('--out', default='runs/mrclam')
+    run.add_argument('--params-file', default=None)
+    run.add_argument('--duration', type=float, default=0.0)
+    run.add_argument('-p', '--param', action='append', default=[])
+    args = parser.parse_args(argv)
+    if args.command == 'calibrate':
+        recorded = run_bag.recorded_settings(args.bag)
+        settings, _node, _u = build_settings(
+            None, None, [f'{k}:={ros_literal(v)}' for k, v in recorded.items()])
+        values = calibrate(args.bag, settings)
+        print(f'# {values["bearings"]} bearings ({values["outliers"]} gross outliers left out, '
+              f'worst {values["worst_outlier_rad"]:.3f} rad), {values["periods"]} odometry '
+              f'periods')
+        print(params_snippet(values))
+        return 0
+    os.makedirs(args.out, exist_ok=True)
+    rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
+                      args.duration) for r in args.robots]
+    print(format_table(rows))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
