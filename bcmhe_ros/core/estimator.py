@@ -66,12 +66,20 @@ class BcdMhe:
         return self._guarded(self.engine.step, (stamp_ns, wheel_speeds, inertial), ids, bearings)
 
     def _guarded(self, call, args, ids, bearings) -> TickEstimate:
+        error = self._malformed(ids, bearings)
+        if error is not None:             # a caller's error: nothing is changed, it is told
+            raise ValueError(error)
         snap = snapshot(self.engine, ids)
         reason = self._implausible(bearings)
-        frames = [(ids, bearings)] if reason is None else []
+        frames = [(ids, bearings)] if reason is None else []      # implausible: left out
         for frame in frames + [(np.zeros(0, np.int64), np.zeros((0, 2)))]:
             try:
                 est = call(*args, *frame)
+            except ValueError as e:
+                if not isinstance(e, np.linalg.LinAlgError):
+                    restore(self.engine, snap)      # bad arguments (checked before any change)
+                    raise
+                reason = reason or f'{type(e).__name__}: {e}'
             except Exception as e:  # noqa: BLE001 - any failure of the numerics: undo the tick
                 reason = reason or f'{type(e).__name__}: {e}'
             else:
@@ -85,12 +93,25 @@ class BcdMhe:
         raise EstimatorFault(f'tick at {int(args[0])} ns failed ({reason}), also without its '
                              f'bearings; skipped, the state is that of the tick before')
 
-    def _implausible(self, bearings) -> Optional[str]:
-        """Why a frame cannot be used as it is (None: it can). The TickAssembler drops such
-        points one by one; a direct caller's frame is left out whole."""
-        Y = np.asarray(bearings, dtype=float).reshape(-1, 2)
+    @staticmethod
+    def _malformed(ids, bearings) -> Optional[str]:
+        """A frame no caller should pass (``start``/``step`` raise ValueError, nothing changes):
+        mismatched shapes, duplicate ids, non-finite values."""
+        ids = np.asarray(ids).reshape(-1)
+        Y = np.asarray(bearings, dtype=float)
+        if Y.size % 2 or Y.reshape(-1, 2).shape[0] != ids.shape[0]:
+            return f'{ids.shape[0]} ids but bearings of shape {Y.shape}'
+        if np.unique(ids).size != ids.size:
+            return 'duplicate landmark ids in one bearing frame'
         if not np.all(np.isfinite(Y)):
-            return 'non-finite bearings'
+            return 'bearings must be finite'
+        return None
+
+    def _implausible(self, bearings) -> Optional[str]:
+        """Why a well-formed frame cannot be used (None: it can): bearing norms outside the
+        band. Such a frame is left out whole and the fault recorded; the TickAssembler drops
+        such points one by one before they get here."""
+        Y = np.asarray(bearings, dtype=float).reshape(-1, 2)
         s = self.settings
         norm = np.hypot(Y[:, 0], Y[:, 1])
         if np.any((norm < s.bearing_norm_min) | (norm > s.bearing_norm_max)):

@@ -219,6 +219,10 @@ def main(argv=None):
     parser.add_argument("--map-size", action="store_true",
                         help="per-tick cost with 1,000 and 10,000 landmarks in the map")
     args = parser.parse_args(argv)
+    try:
+        load_scenario(args.scenario)
+    except (OSError, ValueError) as e:
+        parser.exit(2, f"benchmark: --scenario {args.scenario}: {' '.join(str(e).split())}\n")
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}")

@@ -123,7 +123,7 @@ def test_results_are_bit_identical_for_any_worker_count_and_repeated_runs(profil
     def run(workers):
         out = []
         run_ticks(ticks, truth, settings_for_scenario(cfg, profile_name, workers=workers,
-                                                      chunk_size=4),
+                                                      chunk_size=8),
                   on_estimate=lambda t, e: out.append((e.pose, e.pose_covariance, e.landmarks,
                                                        e.landmark_covariances)))
         return out

@@ -225,6 +225,9 @@ def test_sim_waits_for_a_late_estimator_and_the_map_is_latched(context):
     try:
         spin_until(executor, lambda: not thread.is_alive()
                    and est.assembler.counters['ticks'] == n, 60.0, f'{n} ticks')
+        # a busy node holds its newest map back (visualization_budget) and draws it a moment
+        # later: the viewer joins after that, so the latched copy is the only one it gets
+        spin_until(executor, lambda: est._visual_pending is None, 10.0, 'the last map drawn')
         executor.add_node(late)
         for t, key in ((topics.ESTIMATE_LANDMARKS, 'markers'), (topics.ESTIMATE_PATH, 'path')):
             assert t.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
