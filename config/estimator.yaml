@@ -43,6 +43,8 @@ bcmhe_estimator:
     bearing_max_angle: 3.141592653589793  # FOV gate [rad] off the body x axis, in (0, pi]; pi = no gate
     bearing_norm_min: 0.5              # bearing points shorter than this are dropped (points_bad_norm)
     bearing_norm_max: 1.5              # ... and longer than this (> bearing_norm_min); a bearing is ~unit
+    time_jump: 10.0                    # [s] forward jump held as suspect: glitch dropped or restart (0.0 = off)
+    reset_on_backward_jump: false      # a backward jump beyond time_jump restarts instead of being rejected
     max_frame_points: 1000             # most points of one bearing frame used; excess dropped (points_over_cap)
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: [0.0, 0.0, 0.0]      # z_0 [m, m, rad]: the known initial pose = map origin

@@ -156,6 +156,15 @@ class EstimatorSettings:
               "last points of the frame first) is dropped and counted (points_over_cap), so "
               "one burst frame cannot stall the estimator (a 20,000-point frame took 164 ms).",
         low=1, strict=False)
+    time_jump: float = setting(
+        10.0, "[s] A stamp more than this ahead of its stream's previous one is held as "
+              "suspect: if the stream's next message continues the old timeline it was a "
+              "glitch (dropped, time_glitches); if it continues the new one the clock jumped "
+              "and the estimator restarts (map and window, time_jumps). 0 = no check.",
+        low=0.0, strict=False)
+    reset_on_backward_jump: bool = setting(
+        False, "A stamp more than time_jump behind its stream's previous one (a looping bag) "
+               "restarts the estimator instead of being rejected as backwards.")
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: tuple = setting(
         (0.0, 0.0, 0.0), "z_0 [m, m, rad]: the known initial pose, origin of the map frame.",

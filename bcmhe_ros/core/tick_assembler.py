@@ -21,6 +21,11 @@ Imperfect input (each case counted under its key in ``counters`` and reported on
 
 * stamp older than ``last``: the message is rejected (``<s>_backwards``, and the total
   ``stamp_backwards``); stamp equal to ``last``: rejected (``<s>_duplicate``).
+* time jumps (``time_jump``): a stamp more than that ahead of ``last`` is held as suspect;
+  the stream's next message decides: the old timeline goes on -> the suspect is dropped
+  (``time_glitches``); the new one goes on -> the clock jumped: a fresh estimator, every
+  stream emptied (``time_jumps``). A jump back by more than ``time_jump`` restarts likewise
+  with ``reset_on_backward_jump``, else it is rejected as backwards.
 * non-finite wheel speeds or inertial increment: rejected (``<s>_nonfinite``); its stamp still
   counts as delivered, so the sample is then treated as missing.
 * inertial increment whose interval is not [t_k - dt_vis, t_k]: rejected
@@ -87,13 +92,13 @@ def _counter_keys() -> list[str]:
     keys = ['ticks', 'forced_ticks']
     for s in STREAMS:
         keys += [f'{s}_received', f'{s}_rejected', f'{s}_backwards', f'{s}_duplicate',
-                 f'{s}_off_grid', f'{s}_late', f'{s}_malformed']
+                 f'{s}_off_grid', f'{s}_late', f'{s}_malformed', f'{s}_time_glitch']
     keys += ['wheel_speeds_nonfinite', 'wheel_speeds_before_start', 'inertial_nonfinite',
              'inertial_bad_interval', 'inertial_before_start', 'stamp_backwards',
              'points_dropped', 'points_nonfinite', 'points_zero', 'points_duplicate_id',
              'points_outside_fov', 'points_bad_norm', 'points_over_cap', 'inertial_unused',
              'odometry_gaps', 'inertial_missing', 'bearings_missing', 'estimator_restored',
-             'estimator_failed']
+             'estimator_failed', 'time_glitches', 'time_jumps']
     return keys
 
 
@@ -104,6 +109,7 @@ class StreamBuffer:
         self.name = name
         self.last: Optional[int] = None      # newest stamp delivered (inertial: end stamp)
         self.pending: dict = {}              # stamp -> data
+        self.suspect: Optional[tuple] = None  # (stamp, add_* record) of a forward jump
 
     def __len__(self) -> int:
         return len(self.pending)
@@ -180,6 +186,65 @@ class TickAssembler:
         return {k: v for k, v in self.counters.items() if v and k not in INFORMATIONAL}
 
     def add_wheel_speeds(self, rec: WheelSpeeds) -> list[TickEstimate]:
+        return self._screen('wheel_speeds', int(rec.stamp_ns), rec, self._add_wheel_speeds)
+
+    def add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
+        if not self.uses_inertial:
+            return self._add_inertial(rec)
+        return self._screen('inertial', int(rec.end_ns), rec, self._add_inertial)
+
+    def add_bearings(self, rec: BearingFrame) -> list[TickEstimate]:
+        return self._screen('bearings', int(rec.stamp_ns), rec, self._add_bearings)
+
+    def _screen(self, stream: str, stamp: int, rec, add) -> list[TickEstimate]:
+        """Time jumps (``time_jump``, ``reset_on_backward_jump``) before the usual checks."""
+        jump = int(round(self.settings.time_jump * 1e9))
+        buffer = self.streams[stream]
+        if jump <= 0 or buffer.last is None:
+            return add(rec)
+        out = []
+        if buffer.suspect is not None:
+            s_stamp, s_rec = buffer.suspect
+            buffer.suspect = None
+            if buffer.last < stamp <= buffer.last + jump:       # the old timeline goes on
+                self._drop_suspect(stream, f'{stream}: a stamp {s_stamp - buffer.last} ns '
+                                   f'ahead of the stream was a glitch (the next continues the '
+                                   f'old timeline); dropped')
+            elif s_stamp < stamp <= s_stamp + jump:             # the new timeline goes on
+                out += self._restart(f'{stream} jumped {(s_stamp - buffer.last) / 1e9:+.3f} s')
+                self.counters[stream + '_received'] -= 1        # add() counts it now
+                out += add(s_rec)
+                return out + add(rec)
+            else:                                               # neither: drop the suspect
+                self._drop_suspect(stream, f'{stream}: a stamp {s_stamp - buffer.last} ns ahead '
+                                   f'of the stream was followed by neither timeline; dropped')
+        if stamp > buffer.last + jump:
+            buffer.suspect = (stamp, rec)                       # wait for the next message
+            self.counters[stream + '_received'] += 1
+            return out
+        if stamp < buffer.last - jump and self.settings.reset_on_backward_jump:
+            out += self._restart(f'{stream} jumped {(stamp - buffer.last) / 1e9:+.3f} s back')
+        return out + add(rec)
+
+    def _drop_suspect(self, stream: str, reason: str):
+        """The held message was a glitch (counted as received when it was held)."""
+        self.counters['time_glitches'] += 1
+        self._reject(stream, 'time_glitch', reason)
+
+    def _restart(self, why: str) -> list[TickEstimate]:
+        """The clock jumped: a fresh estimator (map and window), every stream emptied."""
+        self.counters['time_jumps'] += 1
+        if self._log is not None:
+            self._log(f'WARN: {why}: the estimator restarts (map and window cleared, '
+                      f'time_jumps={self.counters["time_jumps"]})')
+        self.estimator.close()
+        self.estimator = BcdMhe(self.settings)
+        self.streams = {s: StreamBuffer(s) for s in STREAMS}
+        self._t0 = self._t_prev = None
+        self._last_omega = None
+        return []
+
+    def _add_wheel_speeds(self, rec: WheelSpeeds) -> list[TickEstimate]:
         s = 'wheel_speeds'
         self.counters[s + '_received'] += 1
         omega = np.asarray(rec.omega, dtype=np.float64)
@@ -196,7 +261,7 @@ class TickAssembler:
         self.streams[s].pending[stamp] = omega.copy()
         return self._advance()
 
-    def add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
+    def _add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
         s = 'inertial'
         self.counters[s + '_received'] += 1
         if not self.uses_inertial:
@@ -220,7 +285,7 @@ class TickAssembler:
         self.streams[s].pending[end] = delta.copy()
         return self._advance()
 
-    def add_bearings(self, rec: BearingFrame) -> list[TickEstimate]:
+    def _add_bearings(self, rec: BearingFrame) -> list[TickEstimate]:
         s = 'bearings'
         self.counters[s + '_received'] += 1
         ids = np.asarray(rec.ids)

@@ -98,10 +98,8 @@ def test_any_pose_with_covariance_converts_or_is_malformed(q, p, cov):
 
 # --- the assembler, fed messages in random orders --------------------------------------------
 ACTIONS = st.sampled_from(['keep'] * 6 + ['drop', 'twice', 'shift', 'back', 'value', 'frame',
-                                          'big_endian'])
-# Not drawn: 'hour' (+1 h on one message). Once every stream has such a stamp the assembler
-# runs every tick of the gap (36,000 for an hour): time jumps are not handled yet (README,
-# Known limitations); _mutate still knows the action for the long run of that fix.
+                                          'big_endian', 'hour'])
+# 'hour': +1 h on one message, a glitch the time-jump check drops (core.tick_assembler).
 
 
 def _mutate(stream, rec, action, value, shift):
