@@ -26,6 +26,7 @@ bcmhe_estimator:
     max_landmark_step: 1.0             # largest landmark move of one iteration [m]; our choice
     # -- anchored ---------------------------------------------------------------------------
     window_iterations: 2               # Gauss-Newton iterations of the window problem per tick (anchored, batch)
+    window_tolerance: 0.001            # stop the iterations once a step's predicted cost decrease is below this (anchored)
     reentry_inflation: 1.0             # >= 1, on the conditional of a landmark seen again after leaving the window
     bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
     conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)

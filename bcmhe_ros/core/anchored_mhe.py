@@ -20,7 +20,8 @@ Per tick k, from the window k0 = max(0, k-N) .. k:
 
 * new landmarks are initialised on their first ray (``core.landmark_init``) and anchored to
   the pose they were first seen from;
-* Gauss-Newton (``window_iterations``, each step halved until the cost decreases) over the
+* Gauss-Newton (``window_iterations``, each step halved until the cost decreases, stopped
+  early once a step's predicted decrease is below ``window_tolerance``) over the
   window states and every landmark with a bearing in ticks k0+1..k (y_k0 is already in the
   arrival cost; at k0 = 0 the pose is known and y_0 is in the window);
 * from the window's covariance: Pi_k (the newest pose's marginal), each window landmark's
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+import scipy.linalg
 
 from .batched import left2, outer2, right
 from .conditional_prior import Attachments, cross_covariance
@@ -346,56 +348,77 @@ class AnchoredMhe:
         cross = [(0, slot_f, np.einsum("lai,lab,lbj->ij", G[attached], Ci[attached],
                                        B[attached]))] if factor else []
         return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, cross=cross,
-                    drift=drift, F=Fw, B=B, factor=slot_f,
+                    drift=drift, F=Fw, B=B, factors=[slot_f] if factor else [],
                     eta=slot_d if drift is not None else None)
 
     # -- the window problem -------------------------------------------------------------------
-    def _motion(self, win, Z, drift=None, eta=None, factor=None):
-        """Pose prior at the window start (jointly with the shared drift eta of re-entered
-        landmarks, if any) and the motion links: H, g, cost over Z = (window states, eta)."""
-        s = self.settings
+    def _motion_terms(self, win, problem) -> dict:
+        """What the motion part of the window cost keeps over a tick's iterations: the prior's
+        information and mean, the inertial links (linear: their Hessian is fixed) and the wheel
+        speeds of the wheel links."""
         w = len(win)
-        nz = Z.shape[0]
-        H, g = np.zeros((3 * nz, 3 * nz)), np.zeros(3 * nz)
+        drift, eta, factors = problem["drift"], problem["eta"], problem["factors"]
+        nz = w + len(factors) + (drift is not None)
+        H = np.zeros((3 * nz, 3 * nz))
         start = win[0]
         if drift is None:
-            I0 = np.linalg.inv(start.P)
-            e0 = Z[0] - start.z
-            H[:3, :3] += I0
-            g[:3] += I0 @ e0
+            I0 = _sym(np.linalg.inv(start.P))
+            sl, m0 = np.arange(3), start.z
         else:
             J = np.block([[start.P, drift["X"].T], [drift["X"], drift["P"]]])
             I0 = _sym(np.linalg.inv(_sym(J)))
-            e0 = np.concatenate([Z[0] - start.z, Z[eta] - drift["mean"]])
-            sl = np.r_[0:3, 3 * eta:3 * eta + 3]
-            H[np.ix_(sl, sl)] += I0
-            g[sl] += I0 @ e0
-        cost = float(e0 @ I0 @ e0)
-        if factor is not None:                             # f ~ N(0, I), independent
-            f = Z[factor]
-            H[3 * factor:3 * factor + 3, 3 * factor:3 * factor + 3] += np.eye(3)
-            g[3 * factor:3 * factor + 3] += f
-            cost += float(f @ f)
-        if w == 1:
-            return H, g, cost
-        blocks = []
-        if "inertial" in self.links:
+            sl, m0 = np.r_[0:3, 3 * eta:3 * eta + 3], np.concatenate([start.z, drift["mean"]])
+        H[np.ix_(sl, sl)] += I0
+        for i in factors:                                  # f ~ N(0, I), independent
+            H[3 * i:3 * i + 3, 3 * i:3 * i + 3] += np.eye(3)
+        terms = dict(H=H, I0=I0, sl=sl, m0=m0, factors=factors, U=None, Ws=None)
+        if w > 1 and "inertial" in self.links:
             U = np.array([r.u if r.u is not None else np.full(3, np.nan) for r in win[1:]])
             have = np.all(np.isfinite(U), axis=1)
-            d = Z[1:w] - Z[:w - 1] - np.where(have[:, None], U, 0.0)
             info = np.where(have[:, None, None], self.Q_in_inv, 0.0)
-            blocks.append((d, np.broadcast_to(np.eye(3), (w - 1, 3, 3)), info))
-        if "wheels" in self.links:
-            Ws = np.stack([r.W for r in win[1:]])
+            diag, upper, lower = _blocks(H), _blocks(H, 1), _blocks(H, -1)
+            diag[1:w] += info                              # d_l = zeta_{l+1} - zeta_l - u_l
+            diag[:w - 1] += info
+            upper[:w - 1] -= info
+            lower[:w - 1] -= info
+            terms.update(U=np.where(have[:, None], U, 0.0), info_in=info)
+        if w > 1 and "wheels" in self.links:
+            terms["Ws"] = np.stack([r.W for r in win[1:]])
+        return terms
+
+    def _motion(self, terms, Z):
+        """Pose prior at the window start (jointly with the shared drift eta of re-entered
+        landmarks, if any) and the motion links: H, g, cost over Z = (window states, eta)."""
+        s = self.settings
+        nz = Z.shape[0]
+        H, g = terms["H"].copy(), np.zeros(3 * nz)
+        z = Z.reshape(-1)
+        sl, I0 = terms["sl"], terms["I0"]
+        e0 = z[sl] - terms["m0"]
+        Ie0 = I0 @ e0
+        g[sl] += Ie0
+        cost = float(e0 @ Ie0)
+        for i in terms["factors"]:
+            f = Z[i]
+            g[3 * i:3 * i + 3] += f
+            cost += float(f @ f)
+        U, Ws = terms["U"], terms["Ws"]
+        w = U.shape[0] + 1 if U is not None else (Ws.shape[0] + 1 if Ws is not None else 1)
+        if U is not None:
+            d = Z[1:w] - Z[:w - 1] - U
+            Id = np.einsum("lij,lj->li", terms["info_in"], d)
+            cost += float(np.einsum("li,li->", d, Id))
+            g[3:3 * w] += Id.reshape(-1)
+            g[:3 * w - 3] -= Id.reshape(-1)
+        if Ws is not None:
             zm, F, Sig = self.models.wheel_links(Z[:w - 1], Ws, s.Q_odo)
             info = _sym(np.linalg.inv(Sig + COV_FLOOR * np.eye(3)))
-            blocks.append((Z[1:w] - zm, F, info))
-        diag, upper, lower = _blocks(H), _blocks(H, 1), _blocks(H, -1)
-        for d, F, info in blocks:
+            d = Z[1:w] - zm
             # residual d_l = zeta_{l+1} - f(zeta_l): d/d zeta_{l+1} = I, d/d zeta_l = -F
             Id = np.einsum("lij,lj->li", info, d)
             cost += float(np.einsum("li,li->", d, Id))
             FtI = np.swapaxes(F, 1, 2) @ info
+            diag, upper, lower = _blocks(H), _blocks(H, 1), _blocks(H, -1)
             diag[1:w] += info
             diag[:w - 1] += FtI @ F
             upper[:w - 1] -= FtI
@@ -407,11 +430,14 @@ class AnchoredMhe:
     def _linearise(self, win, problem, Z, L):
         p = problem
         t0 = time.perf_counter()
-        Hll, gl, Hzl, Hzz, gz, lcost, M, SH, Sg = self.blocks.evaluate(
-            L, Z, p["Y"], p["A"], p["E"], p["l0"], p["G"], p["SC"], p["za"], self.SV, p["F"],
-            p["B"], reduced=True)
+        if "packed" not in p:        # the tick's fixed inputs, laid out once for its iterations
+            p["packed"] = self.blocks.pack(p["Y"], p["A"], p["E"], p["l0"], p["G"], p["SC"],
+                                           p["za"], self.SV, p["F"], p["B"])
+        Hll, gl, Hzl, Hzz, gz, lcost, M, SH, Sg = p["packed"].evaluate(L, Z, reduced=True)
         self._landmark_time += time.perf_counter() - t0
-        H, g, mcost = self._motion(win, Z, problem["drift"], problem["eta"], problem["factor"])
+        if "motion" not in p:
+            p["motion"] = self._motion_terms(win, p)
+        H, g, mcost = self._motion(p["motion"], Z)
         w = Z.shape[0]
         _blocks(H)[:w] += Hzz
         for i, j, Hij in p["cross"]:    # attached priors couple zeta_0 and f
@@ -424,7 +450,7 @@ class AnchoredMhe:
         """Gauss-Newton over (window states, window landmarks), landmarks eliminated by their
         Schur complements; returns the solution and the linearisation at it."""
         s = self.settings
-        extra = (problem["factor"] is not None) + (problem["drift"] is not None)
+        extra = len(problem["factors"]) + (problem["drift"] is not None)
         Z = np.stack([self._warm.get(r.k, r.z) for r in win[:-1]] + [win[-1].z]
                      + [np.zeros(3)] * extra)
         if problem["drift"] is not None:
@@ -433,6 +459,8 @@ class AnchoredMhe:
         lin = self._linearise(win, problem, Z, L)
         for _ in range(s.window_iterations):
             dz, dl = self._step(lin)
+            if lin["decrease"] < s.window_tolerance:        # converged: keep lin as it is
+                break
             big = np.linalg.norm(dl, axis=1) > s.max_landmark_step
             if big.any():
                 dl[big] *= (s.max_landmark_step / np.linalg.norm(dl[big], axis=1))[:, None]
@@ -458,6 +486,9 @@ class AnchoredMhe:
         dz = -np.linalg.solve(_sym(S), rhs)
         dl = -np.einsum("lij,lj->li", M, lin["gl"] + np.einsum("lai,a->li", lin["Hzl"], dz))
         lin["S"] = S
+        # the Gauss-Newton model's decrease of the cost (sum of squares, not halved) along
+        # the full step: rhs^T S^-1 rhs, the landmarks' part already eliminated
+        lin["decrease"] = -float(rhs @ dz)
         return dz.reshape(-1, 3), dl
 
     def _conditionals(self, win, problem, Z, L, lin):
@@ -486,9 +517,7 @@ class AnchoredMhe:
         # covariance given zeta_k: what the landmarks share through the other states. Its 3
         # strongest directions (over all landmarks) become the loadings B on the common factor
         # f_k; the rest of it stays in each landmark's own covariance.
-        Sc = Spp - Spp[:, kk] @ Pk_inv @ Spp[kk, :]
-        w_, V_ = np.linalg.eigh(_sym(Sc))
-        half = V_ * np.sqrt(np.maximum(w_, 0.0))             # Sc = half half^T
+        half = _conditional_factor(S, Spp, kk, Pk_inv)      # Sc = half half^T
         n_rows = rows.size
         S_ll, G = np.empty((n_rows, 2, 2)), np.empty((n_rows, 2, 3))
         A = np.empty((n_rows, 2, half.shape[1]))
@@ -507,8 +536,11 @@ class AnchoredMhe:
         gram = None
         for part in self.blocks.map_blocks(per_landmark, n_rows):   # summed in block order
             gram = part if gram is None else gram + part
-        _, V = np.linalg.eigh(_sym(gram))                    # right singular vectors of A
-        V3 = np.ascontiguousarray(V[:, ::-1][:, :3])         # (n,3), strongest first
+        n_f = min(3, gram.shape[0])                          # right singular vectors of A
+        _, V = scipy.linalg.eigh(_sym(gram), subset_by_index=[gram.shape[0] - n_f,
+                                                              gram.shape[0] - 1], driver="evr")
+        V3 = np.zeros((gram.shape[0], 3))
+        V3[:, :n_f] = V[:, ::-1]                             # (n,3), strongest first
         B = np.empty((n_rows, 2, 3))
         D = np.empty((n_rows, 2, 2))
 
@@ -527,6 +559,33 @@ class AnchoredMhe:
         # a later re-entry uses l_j | zeta_k with f_k marginalised: C + B B^T
         self.attachments.record(rows, rec.k, L, G, _sym(beta * (D + B @ np.swapaxes(B, 1, 2))),
                                 rec.P)
+
+
+def _conditional_factor(S, Spp, kk, Pk_inv):
+    """A factor ``half`` (n x r) of the window states' covariance given the newest pose,
+    Sc = Spp - Spp[:, kk] Pi_k^-1 Spp[kk, :] = half half^T (zero in the rows kk).
+
+    Sc restricted to the other states is the inverse of their block S_rr of the information
+    S: with S_rr = R^T R, half = R^-1 there (a Cholesky factor and a triangular inverse). Only
+    half half^T enters the conditionals (the loadings B = A V3 and the rest R do not depend on
+    which factor), so where S_rr is not numerically positive definite the symmetric
+    eigendecomposition of Sc serves instead."""
+    n = S.shape[0]
+    rest = np.setdiff1d(np.arange(n), kk)
+    if rest.size == 0:                                       # the window is the newest pose
+        return np.zeros((n, 1))
+    try:
+        R = np.linalg.cholesky(_sym(S[np.ix_(rest, rest)])).T
+        Rinv, info = scipy.linalg.lapack.dtrtri(R, lower=0)
+        if info != 0 or not np.all(np.isfinite(Rinv)):
+            raise np.linalg.LinAlgError("singular factor")
+        half = np.zeros((n, rest.size))
+        half[rest] = Rinv
+        return half
+    except np.linalg.LinAlgError:
+        Sc = Spp - Spp[:, kk] @ Pk_inv @ Spp[kk, :]
+        w_, V_ = np.linalg.eigh(_sym(Sc))
+        return V_ * np.sqrt(np.maximum(w_, 0.0))
 
 
 def _checked_frame(ids, bearings):

@@ -99,6 +99,10 @@ class EstimatorSettings:
     window_iterations: int = setting(
         2, "anchored, batch: Gauss-Newton iterations of the window problem per tick (each "
            "step halved until the cost decreases).", low=1, strict=False)
+    window_tolerance: float = setting(
+        1e-3, "anchored: the Gauss-Newton iterations stop early when a step's predicted cost "
+              "decrease (chi-square units: 1 = one standard deviation squared) is below this; "
+              "0 = always run window_iterations.", low=0.0, strict=False)
     reentry_inflation: float = setting(
         1.0, "anchored: factor >= 1 on the conditional covariance a landmark seen again after "
              "leaving the window re-enters with (its correlations with the rest of the old map "

@@ -107,91 +107,13 @@ class LandmarkBlocks:
         Returns H_ll (L,2,2), g_l (L,2), H_zl (L,3w,2), H_zz (w,3,3) and g_z (3w) summed over
         the landmarks, and the summed cost; with ``reduced`` also M (L,2,2) = H_ll^-1 and the
         Schur terms sum H_zl M H_zl^T (3w,3w) and sum H_zl M g_l (3w)."""
-        L, w, W = Lx.shape[0], Z.shape[0], self.W
-        n_blocks = max(1, -(-L // BLOCK))
-        n_chunks = n_blocks * BLOCK_CHUNKS
-        Lp = n_chunks * CHUNK
-        # Landmark-major C-order inputs: each chunk is a row slice whose memory is the
-        # column-major layout of the mapped CasADi inputs (as in core.landmark_subproblem).
-        LX, YY, AA, EE = (np.zeros((Lp, 2)), np.zeros((Lp, W, 2)), np.zeros((Lp, W)),
-                          np.zeros((Lp, W)))
-        L0, GG, SCC, ZA = (np.zeros((Lp, 2)), np.zeros((Lp, 3, 2)), np.zeros((Lp, 2, 2)),
-                           np.zeros((Lp, 3)))
-        FF, BB = np.zeros((Lp, W)), np.zeros((Lp, 3, 2))
-        LX[:, 0] = L0[:, 0] = 1.0        # padding rows: a zero-cost prior on a point, unseen
-        SCC[:] = np.eye(2)
-        EE[:, 0] = FF[:, 0] = 1.0
-        LX[:L], YY[:L, :w], AA[:L, :w], EE[:L, :w] = Lx, Y, A, E
-        L0[:L], GG[:L], SCC[:L], ZA[:L] = l0, np.swapaxes(G, 1, 2), np.swapaxes(SC, 1, 2), za
-        FF[:L, :w], BB[:L] = F, np.swapaxes(B, 1, 2)
-        Zp = np.empty((W, 3))
-        Zp[:w], Zp[w:] = Z, Z[-1]
-        Zc = np.ascontiguousarray(Zp)                    # (W, 3) = column-major 3 x W
-        Sv = np.ascontiguousarray(np.asarray(SV, float).T)
-        H_ll, g_l = np.empty((Lp, 2, 2)), np.empty((Lp, 2))
-        H_zl = np.empty((Lp, 2, 3 * W))                  # column-major 3W x 2 per landmark
-        H_zz = np.empty((n_chunks, 3 * W, 3))            # column-major 3 x 3W per chunk
-        g_z, cost = np.empty((n_chunks, 3 * W)), np.empty((n_chunks, 1))
-        M = np.empty((Lp, 2, 2)) if reduced else None
-        SH = np.empty((n_blocks, 3 * w, 3 * w)) if reduced else None
-        Sg = np.empty((n_blocks, 3 * w)) if reduced else None
-        # chunk c's buffers: row slices, i.e. base address + c x (bytes of CHUNK rows); the
-        # shared Z and S_V stay put. All arrays above are fresh C-contiguous float64.
-        per_chunk = [LX, YY, AA, EE, L0, GG, SCC, ZA, FF, BB]
-        ins = [LX, Zc, YY, AA, EE, L0, GG, SCC, ZA, Sv, FF, BB]
-        outs = [H_ll, g_l, H_zl, H_zz, g_z, cost]
-        in_base = np.array([a.ctypes.data for a in ins], dtype=np.int64)
-        in_step = np.array([CHUNK * a[0].nbytes if any(a is b for b in per_chunk) else 0
-                            for a in ins], dtype=np.int64)
-        out_base = np.array([a.ctypes.data for a in outs], dtype=np.int64)
-        out_step = np.array([a[0].nbytes * (CHUNK if a.shape[0] == Lp else 1) for a in outs],
-                            dtype=np.int64)
-        call = getattr(self._chunk, "call_addresses", None)
+        return self.pack(Y, A, E, l0, G, SC, za, SV, F, B).evaluate(Lx, Z, reduced)
 
-        def run(blocks):
-            for blk in blocks:
-                for c in range(blk * BLOCK_CHUNKS, (blk + 1) * BLOCK_CHUNKS):
-                    if call is not None:
-                        call((in_base + c * in_step).tolist(),
-                             (out_base + c * out_step).tolist())
-                        continue
-                    a, b = c * CHUNK, (c + 1) * CHUNK      # no compiler: CasADi's VM
-                    self._chunk.call_into(
-                        [LX[a:b], Zc, YY[a:b], AA[a:b], EE[a:b], L0[a:b], GG[a:b], SCC[a:b],
-                         ZA[a:b], Sv, FF[a:b], BB[a:b]],
-                        [H_ll[a:b], g_l[a:b], H_zl[a:b], H_zz[c], g_z[c], cost[c]])
-                if reduced:                              # eliminate this block's landmarks
-                    a, b = blk * BLOCK, (blk + 1) * BLOCK
-                    Mb = M[a:b] = inv2(np.swapaxes(H_ll[a:b], 1, 2))
-                    Hb = np.ascontiguousarray(H_zl[a:b, :, :3 * w]).reshape(-1, 3 * w)
-                    # K_l^T = M_l^T H_zl,l^T; rows l*2+i of Kt and Hb: landmark l, column i
-                    Kt = left2(np.swapaxes(Mb, 1, 2), Hb.reshape(b - a, 2, 3 * w))
-                    Kt = Kt.reshape(-1, 3 * w)
-                    SH[blk] = Kt.T @ Hb                  # sum_l K_l H_zl,l^T (one GEMM)
-                    Sg[blk] = Kt.T @ g_l[a:b].reshape(-1)
-
-        if self._pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
-            run(range(n_blocks))
-        else:
-            share = -(-n_blocks // self.workers)
-            list(self._pool.map(run, [range(s, min(s + share, n_blocks))
-                                      for s in range(0, n_blocks, share)]))
-        Hzz, gz, total = H_zz[0].copy(), g_z[0].copy(), float(cost[0, 0])
-        for c in range(1, n_chunks):                     # chunk order, whatever the workers
-            Hzz += H_zz[c]
-            gz += g_z[c]
-            total += float(cost[c, 0])
-        # H_zz: column-major 3 x 3W = C-order (3W, 3): block t is rows 3t..3t+2, transposed
-        Hzz = Hzz[:3 * w].reshape(w, 3, 3).transpose(0, 2, 1)
-        out = (np.swapaxes(H_ll[:L], 1, 2), g_l[:L], np.swapaxes(H_zl[:L, :, :3 * w], 1, 2),
-               Hzz, gz[:3 * w], total)
-        if not reduced:
-            return out
-        sh, sg = SH[0].copy(), Sg[0].copy()
-        for blk in range(1, n_blocks):                   # block order, whatever the workers
-            sh += SH[blk]
-            sg += Sg[blk]
-        return out + (M[:L], sh, sg)
+    def pack(self, Y, A, E, l0, G, SC, za, SV, F, B) -> "PackedLandmarks":
+        """The inputs that stay fixed over a tick's Gauss-Newton iterations, laid out once for
+        the compiled chunks (arguments as ``evaluate``); ``.evaluate(Lx, Z, reduced)`` then
+        writes only the landmarks and the window states."""
+        return PackedLandmarks(self, Y, A, E, l0, G, SC, za, SV, F, B)
 
     def map_blocks(self, fn, L: int) -> list:
         """fn(a, b) for the blocks [a, b) of ``BLOCK`` rows of 0..L, over the worker pool (each
@@ -210,3 +132,116 @@ class LandmarkBlocks:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+
+
+class PackedLandmarks:
+    """A window's landmark inputs laid out for ``LandmarkBlocks`` (see ``LandmarkBlocks.pack``).
+
+    Only the chunks that hold landmarks are evaluated: ceil(L / CHUNK) of them, the last one
+    padded. The units of work and of summation are blocks of ``BLOCK_CHUNKS`` chunks, the
+    last one possibly short; both depend on L only, never on the number of workers."""
+
+    def __init__(self, blocks: LandmarkBlocks, Y, A, E, l0, G, SC, za, SV, F, B):
+        self.blocks = blocks
+        W = blocks.W
+        self.L = L = Y.shape[0]
+        self.w = w = Y.shape[1]
+        self.n_chunks = n_chunks = max(1, -(-L // CHUNK))
+        self.n_blocks = -(-n_chunks // BLOCK_CHUNKS)
+        self.Lp = Lp = n_chunks * CHUNK
+        # Landmark-major C-order inputs: each chunk is a row slice whose memory is the
+        # column-major layout of the mapped CasADi inputs (as in core.landmark_subproblem).
+        self.LX = LX = np.zeros((Lp, 2))
+        YY, AA, EE = np.zeros((Lp, W, 2)), np.zeros((Lp, W)), np.zeros((Lp, W))
+        L0, GG, SCC, ZA = (np.zeros((Lp, 2)), np.zeros((Lp, 3, 2)), np.zeros((Lp, 2, 2)),
+                           np.zeros((Lp, 3)))
+        FF, BB = np.zeros((Lp, W)), np.zeros((Lp, 3, 2))
+        LX[:, 0] = L0[:, 0] = 1.0        # padding rows: a zero-cost prior on a point, unseen
+        SCC[:] = np.eye(2)
+        EE[:, 0] = FF[:, 0] = 1.0
+        YY[:L, :w], AA[:L, :w], EE[:L, :w] = Y, A, E
+        L0[:L], GG[:L], SCC[:L], ZA[:L] = l0, np.swapaxes(G, 1, 2), np.swapaxes(SC, 1, 2), za
+        FF[:L, :w], BB[:L] = F, np.swapaxes(B, 1, 2)
+        self.Zc = np.empty((W, 3))                       # (W, 3) = column-major 3 x W
+        Sv = np.ascontiguousarray(np.asarray(SV, float).T)
+        self._keep = (YY, AA, EE, L0, GG, SCC, ZA, FF, BB, Sv)    # the addresses below
+        # chunk c's buffers: row slices, i.e. base address + c x (bytes of CHUNK rows); the
+        # shared Z and S_V stay put. All arrays above are fresh C-contiguous float64.
+        ins = [LX, self.Zc, YY, AA, EE, L0, GG, SCC, ZA, Sv, FF, BB]
+        shared = (self.Zc, Sv)
+        self.in_base = np.array([a.ctypes.data for a in ins], dtype=np.int64)
+        self.in_step = np.array([0 if any(a is b for b in shared) else CHUNK * a[0].nbytes
+                                 for a in ins], dtype=np.int64)
+
+    def evaluate(self, Lx, Z, reduced: bool = False):
+        """``LandmarkBlocks.evaluate`` at landmarks Lx (L,2) and window states Z (w,3)."""
+        L, w, W, Lp, n_chunks, n_blocks = self.L, self.w, self.blocks.W, self.Lp, \
+            self.n_chunks, self.n_blocks
+        if Z.shape[0] != w or Lx.shape[0] != L:
+            raise ValueError(f"packed for {L} landmarks over {w} states, got {Lx.shape[0]} "
+                             f"and {Z.shape[0]}")
+        self.LX[:L] = Lx
+        self.Zc[:w], self.Zc[w:] = Z, Z[-1]
+        H_ll, g_l = np.empty((Lp, 2, 2)), np.empty((Lp, 2))
+        H_zl = np.empty((Lp, 2, 3 * W))                  # column-major 3W x 2 per landmark
+        H_zz = np.empty((n_chunks, 3 * W, 3))            # column-major 3 x 3W per chunk
+        g_z, cost = np.empty((n_chunks, 3 * W)), np.empty((n_chunks, 1))
+        M = np.empty((L, 2, 2)) if reduced else None
+        SH = np.empty((n_blocks, 3 * w, 3 * w)) if reduced else None
+        Sg = np.empty((n_blocks, 3 * w)) if reduced else None
+        outs = [H_ll, g_l, H_zl, H_zz, g_z, cost]
+        in_base, in_step = self.in_base, self.in_step
+        out_base = np.array([a.ctypes.data for a in outs], dtype=np.int64)
+        out_step = np.array([a[0].nbytes * (CHUNK if a.shape[0] == Lp else 1) for a in outs],
+                            dtype=np.int64)
+        chunk = self.blocks._chunk
+        call = getattr(chunk, "call_addresses", None)
+        (YY, AA, EE, L0, GG, SCC, ZA, FF, BB, Sv), LX, Zc = self._keep, self.LX, self.Zc
+
+        def run(span):
+            for blk in span:
+                for c in range(blk * BLOCK_CHUNKS, min(n_chunks, (blk + 1) * BLOCK_CHUNKS)):
+                    if call is not None:
+                        call((in_base + c * in_step).tolist(),
+                             (out_base + c * out_step).tolist())
+                        continue
+                    a, b = c * CHUNK, (c + 1) * CHUNK      # no compiler: CasADi's VM
+                    chunk.call_into(
+                        [LX[a:b], Zc, YY[a:b], AA[a:b], EE[a:b], L0[a:b], GG[a:b], SCC[a:b],
+                         ZA[a:b], Sv, FF[a:b], BB[a:b]],
+                        [H_ll[a:b], g_l[a:b], H_zl[a:b], H_zz[c], g_z[c], cost[c]])
+                if reduced:                              # eliminate this block's landmarks
+                    a, b = blk * BLOCK, min(L, (blk + 1) * BLOCK)
+                    Mb = M[a:b] = inv2(np.swapaxes(H_ll[a:b], 1, 2))
+                    Hb = np.ascontiguousarray(H_zl[a:b, :, :3 * w]).reshape(-1, 3 * w)
+                    # K_l^T = M_l^T H_zl,l^T; rows l*2+i of Kt and Hb: landmark l, column i
+                    Kt = left2(np.swapaxes(Mb, 1, 2), Hb.reshape(b - a, 2, 3 * w))
+                    Kt = Kt.reshape(-1, 3 * w)
+                    SH[blk] = Kt.T @ Hb                  # sum_l K_l H_zl,l^T (one GEMM)
+                    Sg[blk] = Kt.T @ g_l[a:b].reshape(-1)
+
+        pool = self.blocks._pool
+        if pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
+            run(range(n_blocks))
+        else:
+            share = -(-n_blocks // self.blocks.workers)
+            list(pool.map(run, [range(s, min(s + share, n_blocks))
+                                for s in range(0, n_blocks, share)]))
+        Hzz, gz, total = H_zz[0].copy(), g_z[0].copy(), float(cost[0, 0])
+        for c in range(1, n_chunks):                     # chunk order, whatever the workers
+            Hzz += H_zz[c]
+            gz += g_z[c]
+            total += float(cost[c, 0])
+        # H_zz: column-major 3 x 3W = C-order (3W, 3): block t is rows 3t..3t+2, transposed
+        Hzz = Hzz[:3 * w].reshape(w, 3, 3).transpose(0, 2, 1)
+        out = (np.swapaxes(H_ll[:L], 1, 2), g_l[:L], np.swapaxes(H_zl[:L, :, :3 * w], 1, 2),
+               Hzz, gz[:3 * w], total)
+        if not reduced:
+            return out
+        if L == 0:
+            return out + (M, np.zeros((3 * w, 3 * w)), np.zeros(3 * w))
+        sh, sg = SH[0].copy(), Sg[0].copy()
+        for blk in range(1, n_blocks):                   # block order, whatever the workers
+            sh += SH[blk]
+            sg += Sg[blk]
+        return out + (M, sh, sg)
