@@ -100,12 +100,7 @@ def evaluate_bag(path) -> dict:
                    mean_position_error_m=math.nan, max_position_error_m=math.nan,
                    final_heading_error_rad=math.nan)
 
-    spheres = {}
-    if last_markers is not None:
-        spheres = {_landmark_id(m.id): (m.pose.position.x, m.pose.position.y)
-                   for m in last_markers.markers
-                   if m.ns == conv.LANDMARK_NS and m.type == Marker.SPHERE
-                   and m.action == Marker.ADD}
+    spheres = _spheres(last_markers)
     out['landmarks_known'] = len(spheres)
     errors = []
     if truth_map is not None and spheres:
@@ -122,6 +117,23 @@ def evaluate_bag(path) -> dict:
     out['latency_max_ms'] = _float(values.get('tick_latency_max_ms'))
     out['diagnostics_message'] = last_status.message if last_status else None
     return out
+
+
+def _spheres(markers) -> dict:
+    """Landmark id -> (x, y) of the landmark spheres of a MarkerArray (None: {})."""
+    if markers is None:
+        return {}
+    return {_landmark_id(m.id): (m.pose.position.x, m.pose.position.y) for m in markers.markers
+            if m.ns == conv.LANDMARK_NS and m.type == Marker.SPHERE and m.action == Marker.ADD}
+
+
+def final_landmarks(path) -> dict:
+    """Landmark id -> (x, y) of the last landmark marker array in a bag of estimates."""
+    last = None
+    for _topic, type_name, data, _log, _pub in read_raw_messages(os.fspath(path),
+                                                                 [LANDMARKS_TOPIC]):
+        last = (type_name, data)
+    return _spheres(deserialize_message(last[1], get_message_class(last[0]))) if last else {}
 
 
 def _fmt(value: float, digits: int = 4) -> str:

@@ -1,7 +1,7 @@
 """``import_mrclam``: one robot of a UTIAS MRCLAM run -> an MCAP bag of this package's topics.
 
     python -m bcmhe_ros.bag.import_mrclam DIR --robot 3 -o runs/mrclam6_r3.mcap
-            [--dt-odo 0.01] [--dt-vis 0.1] [--max-hold 0.25] [--max-range 0]
+            [--dt-odo 0.01] [--dt-vis 0.1] [--max-hold 0.25] [--max-range 0] [--duration 0]
 
 The UTIAS Multi-Robot Cooperative Localization and Mapping dataset (K. Y. K. Leung,
 Y. Halpern, T. D. Barfoot, H. H. T. Liu, IJRR 30(8), 2011; README "Real data") stores each
@@ -9,8 +9,11 @@ run as whitespace-separated text with ``#`` comment lines: ``Robot<r>_Odometry.d
 v [m/s], omega [rad/s], the velocity commands), ``Robot<r>_Measurement.dat`` (time, barcode,
 range [m], bearing [rad]; the rows of one time stamp are one camera frame),
 ``Robot<r>_Groundtruth.dat`` (time, x, y, theta; Vicon), ``Landmark_Groundtruth.dat``
-(subject, x, y, std-devs) and ``Barcodes.dat`` (subject, barcode). Stamps are kept as they are
-(Unix time) at microsecond resolution, as integer ns.
+(subject, x, y, std-devs) and ``Barcodes.dat`` (subject, barcode). Each file may also be
+gzip-compressed as ``X.dat.gz`` (read when there is no ``X.dat``; errors then name the ``.gz``
+and the line of its text), as in the fixture ``test/data/mrclam6_r3_excerpt``, the first 150 s
+of robot 3 of Dataset 6 cut by ``bag.mrclam_excerpt``. Stamps are kept as they are (Unix time)
+at microsecond resolution, as integer ns.
 
 What the bag holds (``mcap_io.McapWriter``, messages from ``ros.conversions``, log time = the
 header stamp, like a recording of ``sim_node``):
@@ -43,16 +46,19 @@ header stamp, like a recording of ``sim_node``):
 
 There is no ``/inertial_delta``: the robots have no inertial sensor, so ``run_bag`` runs the
 wheel-odometry link (``motion_links: wheels``). Errors (:class:`MrclamFormatError`) name the
-file and the line: a missing file, a malformed line, time going backwards.
+file and the line: a missing file (neither ``X.dat`` nor ``X.dat.gz``), a malformed line, time
+going backwards, a damaged ``.gz``. ``--duration S`` keeps only the first S seconds of the grid.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
 import json
 import math
 import os
 import sys
+import zlib
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -105,33 +111,58 @@ def _time_ns(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t, dtype=np.float64) * 1e6).astype(np.int64) * 1000
 
 
+def data_file(directory: str, name: str) -> str:
+    """The path of the MRCLAM file ``name`` in ``directory``: ``name`` itself, else its gzip
+    form ``name.gz`` (e.g. the fixture test/data/mrclam6_r3_excerpt); MrclamFormatError when
+    neither exists."""
+    path = os.path.join(directory, name)
+    if os.path.isfile(path):
+        return path
+    if os.path.isfile(path + '.gz'):
+        return path + '.gz'
+    raise MrclamFormatError(f'{path}: no such file (nor {name}.gz)')
+
+
+def open_text(path: str):
+    """A text stream of ``path``, decompressed when the name ends in ``.gz``."""
+    if path.endswith('.gz'):
+        return gzip.open(path, 'rt', encoding='ascii', errors='replace')
+    return open(path, encoding='ascii', errors='replace')
+
+
 def read_table(path: str, columns: int, timed: bool = True) -> np.ndarray:
-    """The numeric rows of one MRCLAM file, shape (n, columns); ``timed``: column 0 is a time
-    that never decreases. Raises MrclamFormatError naming the file and the line."""
+    """The numeric rows of one MRCLAM file (plain text or ``.gz``), shape (n, columns);
+    ``timed``: column 0 is a time that never decreases. Raises MrclamFormatError naming the
+    file and the line (for a ``.gz``, the line of the decompressed text)."""
     if not os.path.isfile(path):
         raise MrclamFormatError(f'{path}: no such file')
-    rows, last, last_line = [], -math.inf, 0
-    with open(path, encoding='ascii', errors='replace') as f:
-        for number, line in enumerate(f, start=1):
-            text = line.strip()
-            if not text or text.startswith('#'):
-                continue
-            fields = text.split()
-            if len(fields) != columns:
-                raise MrclamFormatError(f'{path}:{number}: expected {columns} columns, got '
-                                        f'{len(fields)}: {text!r}')
-            try:
-                values = [float(x) for x in fields]
-            except ValueError:
-                raise MrclamFormatError(f'{path}:{number}: not a number in {text!r}') from None
-            if not all(math.isfinite(v) for v in values):
-                raise MrclamFormatError(f'{path}:{number}: non-finite value in {text!r}')
-            if timed:
-                if values[0] < last:
-                    raise MrclamFormatError(f'{path}:{number}: time goes backwards ({values[0]} '
-                                            f'after {last} on line {last_line})')
-                last, last_line = values[0], number
-            rows.append(values)
+    rows, last, last_line, number = [], -math.inf, 0, 0
+    try:
+        with open_text(path) as f:
+            for number, line in enumerate(f, start=1):
+                text = line.strip()
+                if not text or text.startswith('#'):
+                    continue
+                fields = text.split()
+                if len(fields) != columns:
+                    raise MrclamFormatError(f'{path}:{number}: expected {columns} columns, got '
+                                            f'{len(fields)}: {text!r}')
+                try:
+                    values = [float(x) for x in fields]
+                except ValueError:
+                    raise MrclamFormatError(f'{path}:{number}: not a number in '
+                                            f'{text!r}') from None
+                if not all(math.isfinite(v) for v in values):
+                    raise MrclamFormatError(f'{path}:{number}: non-finite value in {text!r}')
+                if timed:
+                    if values[0] < last:
+                        raise MrclamFormatError(f'{path}:{number}: time goes backwards '
+                                                f'({values[0]} after {last} on line '
+                                                f'{last_line})')
+                    last, last_line = values[0], number
+                rows.append(values)
+    except (OSError, EOFError, zlib.error) as e:     # a damaged or truncated .gz
+        raise MrclamFormatError(f'{path}:{number + 1}: cannot read: {e}') from None
     if not rows:
         raise MrclamFormatError(f'{path}: no data rows')
     return np.array(rows, dtype=np.float64)
@@ -152,13 +183,17 @@ class MrclamRun:
 
 
 def load_run(directory: str, robot: int) -> MrclamRun:
-    """Read the five files of ``robot`` (1-5) in ``directory``."""
-    p = lambda name: os.path.join(directory, name)            # noqa: E731
-    odo = read_table(p(f'Robot{robot}_Odometry.dat'), 3)
-    meas = read_table(p(f'Robot{robot}_Measurement.dat'), 4)
-    gt = read_table(p(f'Robot{robot}_Groundtruth.dat'), 4)
-    marks = read_table(p('Landmark_Groundtruth.dat'), 5, timed=False)
-    codes = read_table(p('Barcodes.dat'), 2, timed=False)
+    """Read the five files of ``robot`` (1-5) in ``directory`` (each ``X.dat`` or
+    ``X.dat.gz``)."""
+    names = [f'Robot{robot}_{kind}.dat' for kind in ('Odometry', 'Measurement', 'Groundtruth')]
+    odo_path, meas_path, gt_path, marks_path, codes_path = (          # all found, then read
+        data_file(directory, name) for name in (*names, 'Landmark_Groundtruth.dat',
+                                                'Barcodes.dat'))
+    odo = read_table(odo_path, 3)
+    meas = read_table(meas_path, 4)
+    gt = read_table(gt_path, 4)
+    marks = read_table(marks_path, 5, timed=False)
+    codes = read_table(codes_path, 2, timed=False)
     truth = gt[:, 1:].copy()
     truth[:, 2] = np.unwrap(truth[:, 2])
     return MrclamRun(odometry_t=_time_ns(odo[:, 0]), odometry=odo[:, 1:],

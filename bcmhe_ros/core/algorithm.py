@@ -204,6 +204,7 @@ class Algorithm1:
         means = self.map.means
         means[frame.rows] = self.landmark_stage.solve(means[frame.rows], prior_mean, prior_info,
                                                       Z.T, Yw, Aw, self._Rinv)
+        self.map.touch(frame.rows)
 
     def _solve_states(self, k, frame, past, Z, u) -> np.ndarray:
         """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z."""
@@ -224,6 +225,7 @@ class Algorithm1:
         rows = frame.rows
         if rows.size:
             covs[rows] = self.arrival.correct_landmarks(z_plus, P_plus, l_before, covs[rows])
+            self.map.touch(rows)
         if fixed_pose_covariance is not None:
             return fixed_pose_covariance
         if not s.arrival_state_correction:
@@ -232,19 +234,17 @@ class Algorithm1:
 
     def _push_window(self, k, stamp_ns, frame, z_hat, P_zz, u, timing, t0) -> TickEstimate:
         """Record tick k in the window and hand out its estimate."""
-        lm = self.map
+        published = self.map.published()      # l_hat_k, Pi_jj,k: O(changed rows), shared
         self.window.push(TickRecord(k=k, stamp_ns=stamp_ns, z_hat=z_hat, P_zz=P_zz, u_in=u,
-                                    seen=frame.rows, bearings=frame.bearings,
-                                    l_hat=lm.means.copy(), P_ll=lm.covariances.copy()))
+                                    seen=frame.rows, bearings=frame.bearings, landmarks=published))
         self.k = k
-        timing["total"] = time.perf_counter() - t0
         ids = frame.ids
         self._last = TickEstimate(
             k=k, stamp_ns=stamp_ns, pose=z_hat.copy(), pose_covariance=P_zz.copy(),
-            landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
-            landmark_covariances=lm.covariances.copy(), seen_ids=ids.copy(),
+            map=published, seen_ids=ids.copy(),
             new_ids=ids[frame.new].copy() if frame.new else np.zeros(0, dtype=np.int64),
             timing=timing)
+        timing["total"] = time.perf_counter() - t0
         return self._last
 
     # -- the subproblems' inputs --------------------------------------------------------------
@@ -259,8 +259,7 @@ class Algorithm1:
         if past:
             start = past[0]
             old = lm.born[rows] <= start.k
-            prior_mean[old] = start.l_hat[rows[old]]
-            prior_cov[old] = start.P_ll[rows[old]]
+            prior_mean[old], prior_cov[old] = start.landmarks.gather(rows[old])
         frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
         Yw, Aw = self._window_measurements(rows, frames)
         return prior_mean, np.linalg.inv(prior_cov), Yw, Aw

@@ -235,14 +235,12 @@ class AnchoredMhe:
         # of solve + covariance: the per-landmark work spread over the workers
         timing["landmark_blocks"] = self._landmark_time
         self.k = k
-        timing["total"] = time.perf_counter() - t0
-        lm = self.map
         self._last = TickEstimate(
             k=k, stamp_ns=stamp_ns, pose=rec.z.copy(), pose_covariance=rec.P.copy(),
-            landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
-            landmark_covariances=lm.covariances.copy(), seen_ids=ids.copy(),
+            map=self.map.published(), seen_ids=ids.copy(),
             new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing,
             gated_ids=gated if gated is not None else np.zeros(0, dtype=np.int64))
+        timing["total"] = time.perf_counter() - t0
         return self._last
 
     def _admit_new_landmarks(self, k, z_plus, ids, Y):
@@ -551,8 +549,7 @@ class AnchoredMhe:
 
         self.blocks.map_blocks(loadings, n_rows)
         self._landmark_time += time.perf_counter() - t0
-        self.map.means[rows] = L
-        self.map.covariances[rows] = S_ll
+        self.map.update(rows, L, S_ll)
         beta = s.conditional_inflation
         rec.att_rows, rec.att_l, rec.att_G = rows, L.copy(), G
         rec.att_C, rec.att_B = _sym(beta * D), np.sqrt(beta) * B

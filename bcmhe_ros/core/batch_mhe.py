@@ -68,8 +68,11 @@ def _sym(P):
 
 @dataclass
 class BatchRecord(TickRecord):
-    """A window record with the full joint covariance Pi_k (3+2n, 3+2n) of that tick."""
+    """A window record with l_hat_k (n, 2), its blocks Pi_jj,k (n, 2, 2) and the full joint
+    covariance Pi_k (3+2n, 3+2n) of that tick (the batch MHE's window is O(n^2) anyway)."""
 
+    l_hat: Optional[np.ndarray] = None
+    P_ll: Optional[np.ndarray] = None
     Pi: Optional[np.ndarray] = None
 
 
@@ -367,15 +370,15 @@ class BatchMhe:
         d = 3 + 2 * np.arange(n)[:, None, None]
         blocks = Pi[d + np.arange(2)[None, :, None], d + np.arange(2)[None, None, :]]
         lm.covariances[:] = blocks
+        lm.touch(np.arange(n))                # the joint solve moves every landmark
         P_zz = Pi[:3, :3].copy()
         self.window.push(BatchRecord(k=k, stamp_ns=stamp_ns, z_hat=np.array(z_hat, float),
-                                     P_zz=P_zz, u_in=u, seen=rows, bearings=Y,
+                                     P_zz=P_zz, u_in=u, seen=rows, bearings=Y, landmarks=None,
                                      l_hat=lm.means.copy(), P_ll=blocks.copy(), Pi=Pi.copy()))
         self.k = k
-        timing["total"] = time.perf_counter() - t0
         self._last = TickEstimate(
             k=k, stamp_ns=stamp_ns, pose=np.array(z_hat, float), pose_covariance=P_zz,
-            landmark_ids=lm.ids.copy(), landmarks=lm.means.copy(),
-            landmark_covariances=blocks.copy(), seen_ids=ids.copy(),
+            map=lm.published(), seen_ids=ids.copy(),
             new_ids=ids[new].copy() if new else np.zeros(0, dtype=np.int64), timing=timing)
+        timing["total"] = time.perf_counter() - t0
         return self._last

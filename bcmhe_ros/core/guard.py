@@ -37,15 +37,17 @@ class EstimatorFault(RuntimeError):
 
 def estimate_is_sound(est: TickEstimate) -> bool:
     """Finite estimate with a symmetric positive definite pose covariance and 2x2 landmark
-    covariances with positive diagonal and determinant."""
-    arrays = (est.pose, est.pose_covariance, est.landmarks, est.landmark_covariances)
+    covariances with positive diagonal and determinant. Of the map only the rows published
+    anew with this estimate are checked (``MapSnapshot.fresh``): the others are those of an
+    estimate checked before, unchanged."""
+    means, C = est.map.gather(est.map.fresh)
+    arrays = (est.pose, est.pose_covariance, means, C)
     if not all(np.all(np.isfinite(a)) for a in arrays):
         return False
     try:
         np.linalg.cholesky(0.5 * (est.pose_covariance + est.pose_covariance.T))
     except np.linalg.LinAlgError:
         return False
-    C = est.landmark_covariances
     if C.size:
         det = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
         if not (np.all(C[:, 0, 0] > 0) and np.all(det > 0)):

@@ -3,11 +3,91 @@
 Rows are in first-seen order. Besides the estimate, each row keeps its initialisation (the
 prior of (P_k,l,j) while the landmark is younger than the window: it has no l_hat_{k-N}) and
 the tick it was first seen. Arrays grow by doubling, so adding a landmark is amortised O(1).
+
+What the estimator hands out after a tick is a :class:`MapSnapshot` (``published``): the map
+in chunks of ``CHUNK`` rows that are never written after they are made. A tick rebuilds only
+the chunks holding rows it changed (``touch``, or the methods below, mark them) and shares the
+others with the snapshots before it, so publishing costs O(rows changed + rows / CHUNK), not a
+copy of the map, and a snapshot stays valid however the map changes after it.
 This module never imports rclpy.
 """
 from __future__ import annotations
 
 import numpy as np
+
+CHUNK = 64
+"""Rows per chunk of a :class:`MapSnapshot`."""
+
+
+class MapSnapshot:
+    """The landmark map (ids, l_hat, Pi_jj) as it was when it was published: read-only.
+
+    ``ids``, ``means`` and ``covariances`` are the whole map as arrays, assembled on first
+    use (O(map), cached); ``gather(rows)`` reads rows without assembling it."""
+
+    __slots__ = ("n", "_chunks", "_full", "fresh")
+
+    def __init__(self, n: int, chunks: tuple, fresh: np.ndarray):
+        self.n = n
+        self._chunks = chunks                 # per chunk: (ids, means, covariances), read-only
+        self._full = None
+        self.fresh = fresh                    # rows whose chunk was rebuilt for this snapshot
+
+    @classmethod
+    def of_arrays(cls, ids, means, covariances) -> "MapSnapshot":
+        """A snapshot of given arrays (copied), e.g. for messages read back or tests."""
+        ids = np.array(ids, dtype=np.int64).reshape(-1)
+        means = np.array(means, dtype=float).reshape(-1, 2)
+        covs = np.array(covariances, dtype=float).reshape(-1, 2, 2)
+        chunks = tuple(_frozen(ids[a:a + CHUNK], means[a:a + CHUNK], covs[a:a + CHUNK])
+                       for a in range(0, ids.size, CHUNK))
+        return cls(ids.size, chunks, np.arange(ids.size))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _arrays(self):
+        if self._full is None:
+            parts = list(zip(*self._chunks)) if self._chunks else ([], [], [])
+            full = (np.concatenate(parts[0]) if parts[0] else np.zeros(0, np.int64),
+                    np.concatenate(parts[1]) if parts[1] else np.zeros((0, 2)),
+                    np.concatenate(parts[2]) if parts[2] else np.zeros((0, 2, 2)))
+            for a in full:
+                a.flags.writeable = False
+            self._full = full
+        return self._full
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self._arrays()[0]
+
+    @property
+    def means(self) -> np.ndarray:
+        return self._arrays()[1]
+
+    @property
+    def covariances(self) -> np.ndarray:
+        return self._arrays()[2]
+
+    def gather(self, rows) -> tuple:
+        """(means (r,2), covariances (r,2,2)) of map rows ``rows``, O(len(rows))."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        means, covs = np.empty((rows.size, 2)), np.empty((rows.size, 2, 2))
+        if self._full is not None:
+            return self._full[1][rows], self._full[2][rows]
+        c, r = np.divmod(rows, CHUNK)
+        for ci in np.unique(c).tolist():
+            sel = c == ci
+            _, m, P = self._chunks[ci]
+            means[sel], covs[sel] = m[r[sel]], P[r[sel]]
+        return means, covs
+
+
+def _frozen(*arrays):
+    out = tuple(np.array(a) for a in arrays)
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 class LandmarkMap:
@@ -22,6 +102,8 @@ class LandmarkMap:
         self._P_init = np.zeros((0, 2, 2))
         self._born = np.zeros(0, dtype=np.int64)
         self._n = 0
+        self._chunks: list = []               # the published chunks (MapSnapshot)
+        self._dirty: set = set()              # chunks with rows changed since publishing
 
     def __len__(self) -> int:
         return self._n
@@ -58,6 +140,36 @@ class LandmarkMap:
         return self._born[:self._n]
 
     # -- changes ------------------------------------------------------------------------------
+    def touch(self, rows):
+        """Rows the caller changed in place (through ``means`` / ``covariances``): their
+        chunks are rebuilt at the next :meth:`published`."""
+        self._dirty.update(np.unique(np.asarray(rows, dtype=np.int64) // CHUNK).tolist())
+
+    def update(self, rows, means, covariances):
+        """l_hat and Pi_jj of ``rows``."""
+        self._l[rows], self._P[rows] = means, covariances
+        self.touch(rows)
+
+    def published(self) -> MapSnapshot:
+        """The map as it is now, read-only: the chunks with changed rows are rebuilt, the
+        others shared with earlier snapshots."""
+        n, n_chunks = self._n, -(-self._n // CHUNK)
+        del self._chunks[n_chunks:]
+        fresh = []
+        for c in sorted(self._dirty | set(range(len(self._chunks), n_chunks))):
+            if c >= n_chunks:
+                continue
+            a, b = c * CHUNK, min(n, (c + 1) * CHUNK)
+            chunk = _frozen(self._ids[a:b], self._l[a:b], self._P[a:b])
+            if c < len(self._chunks):
+                self._chunks[c] = chunk
+            else:
+                self._chunks.append(chunk)
+            fresh.append(np.arange(a, b))
+        self._dirty.clear()
+        return MapSnapshot(n, tuple(self._chunks),
+                           np.concatenate(fresh) if fresh else np.zeros(0, np.int64))
+
     def lookup(self, ids: np.ndarray) -> np.ndarray:
         """Rows of ``ids`` (M,), -1 for an id not in the map (nothing is added)."""
         return np.array([self._index.get(j, -1) for j in ids.tolist()], dtype=np.int64)
@@ -81,6 +193,7 @@ class LandmarkMap:
         """The first estimate of new rows, which is also their initialisation."""
         self._l[rows], self._P[rows] = means, covariances
         self._l_init[rows], self._P_init[rows] = means, covariances
+        self.touch(rows)
 
     def _append(self, landmark_id: int, k: int) -> int:
         i = self._n
@@ -99,6 +212,7 @@ class LandmarkMap:
         self._born[i] = k
         self._index[landmark_id] = i
         self._n = i + 1
+        self._dirty.add(i // CHUNK)
         return i
 
     # -- snapshot / restore (the estimator's guard against a poisoned tick) -------------------
@@ -117,5 +231,8 @@ class LandmarkMap:
         n, rows, l, P = snap
         for j in self._ids[n:self._n].tolist():
             del self._index[j]
+        if self._n > n:
+            self._dirty.add(n // CHUNK)
         self._n = n
         self._l[rows], self._P[rows] = l, P
+        self.touch(rows)

@@ -24,7 +24,8 @@ Imperfect input (each case counted under its key in ``counters`` and reported on
 * time jumps (``time_jump``): a stamp more than that ahead of ``last`` is held as suspect;
   the stream's next message decides: the old timeline goes on -> the suspect is dropped
   (``time_glitches``); the new one goes on -> the clock jumped: a fresh estimator, every
-  stream emptied (``time_jumps``). A jump back by more than ``time_jump`` restarts likewise
+  stream emptied (``time_jumps``), and messages older than the jump less ``time_jump``
+  rejected as backwards from then on. A jump back by more than ``time_jump`` restarts likewise
   with ``reset_on_backward_jump``, else it is rejected as backwards.
 * non-finite wheel speeds or inertial increment: rejected (``<s>_nonfinite``); its stamp still
   counts as delivered, so the sample is then treated as missing.
@@ -144,6 +145,7 @@ class TickAssembler:
         # wheel_speeds: stamp -> (2,) omega; inertial: end stamp -> (3,) delta;
         # bearings: stamp -> (ids (M,), bearings (M, 2))
         self.streams = {s: StreamBuffer(s) for s in STREAMS}
+        self._floor: Optional[int] = None     # after a forward clock jump: older is old time
         self._t0: Optional[int] = None
         self._t_prev: Optional[int] = None           # stamp of the last tick run
         self._last_omega: Optional[np.ndarray] = None
@@ -200,6 +202,14 @@ class TickAssembler:
         """Time jumps (``time_jump``, ``reset_on_backward_jump``) before the usual checks."""
         jump = int(round(self.settings.time_jump * 1e9))
         buffer = self.streams[stream]
+        if self._floor is not None and stamp < self._floor:   # from before a forward jump
+            if self.settings.reset_on_backward_jump:
+                return self._restart(f'{stream} jumped {(stamp - self._floor) / 1e9:+.3f} s '
+                                     f'back') + add(rec)
+            self.counters[stream + '_received'] += 1
+            self.counters['stamp_backwards'] += 1
+            return self._reject(stream, 'backwards', f'stamp {stamp} ns is from before the '
+                                f'clock jumped to {self._floor + jump} ns; message rejected')
         if jump <= 0 or buffer.last is None:
             return add(rec)
         out = []
@@ -211,7 +221,8 @@ class TickAssembler:
                                    f'ahead of the stream was a glitch (the next continues the '
                                    f'old timeline); dropped')
             elif s_stamp < stamp <= s_stamp + jump:             # the new timeline goes on
-                out += self._restart(f'{stream} jumped {(s_stamp - buffer.last) / 1e9:+.3f} s')
+                out += self._restart(f'{stream} jumped {(s_stamp - buffer.last) / 1e9:+.3f} s',
+                                     floor=s_stamp - jump)
                 self.counters[stream + '_received'] -= 1        # add() counts it now
                 out += add(s_rec)
                 return out + add(rec)
@@ -231,8 +242,11 @@ class TickAssembler:
         self.counters['time_glitches'] += 1
         self._reject(stream, 'time_glitch', reason)
 
-    def _restart(self, why: str) -> list[TickEstimate]:
-        """The clock jumped: a fresh estimator (map and window), every stream emptied."""
+    def _restart(self, why: str, floor: Optional[int] = None) -> list[TickEstimate]:
+        """The clock jumped: a fresh estimator (map and window), every stream emptied. After a
+        forward jump (``floor``: its new stamp less ``time_jump``) a message of any stream
+        older than ``floor`` is of the old timeline and rejected as backwards (it must not
+        start the fresh estimator in the past)."""
         self.counters['time_jumps'] += 1
         if self._log is not None:
             self._log(f'WARN: {why}: the estimator restarts (map and window cleared, '
@@ -240,6 +254,7 @@ class TickAssembler:
         self.estimator.close()
         self.estimator = BcdMhe(self.settings)
         self.streams = {s: StreamBuffer(s) for s in STREAMS}
+        self._floor = floor
         self._t0 = self._t_prev = None
         self._last_omega = None
         return []

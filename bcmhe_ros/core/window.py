@@ -3,7 +3,9 @@
 Each record keeps what the arrival cost at window start and the subproblems need later,
 exactly as it was at that tick (docs/design.md C4: keep the history, don't recompute it):
 z_hat_k, Pi_zz,k, the inertial increment u_{k-1} that ends at k, the bearing frame y_k
-(as landmark indices), and a snapshot of l_hat_k and Pi_jj,k.
+(as landmark indices), and the map l_hat_k, Pi_jj,k as published at k (a read-only
+``MapSnapshot`` that shares its unchanged chunks with the ticks before: O(changed rows) per
+tick, not a copy of the map).
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+
+from .landmark_map import MapSnapshot
 
 
 @dataclass
@@ -23,8 +27,7 @@ class TickRecord:
     u_in: Optional[np.ndarray]   # (3,) u_{k-1}, None at k = 0
     seen: np.ndarray             # (M,) landmark indices seen at k
     bearings: np.ndarray         # (M,2)
-    l_hat: np.ndarray            # (n_known,2) snapshot of l_hat_k
-    P_ll: np.ndarray             # (n_known,2,2) snapshot of Pi_jj,k
+    landmarks: Optional[MapSnapshot]  # l_hat_k and Pi_jj,k of every known landmark
 
 
 class Window:

@@ -10,8 +10,9 @@
 ``--dense``: the whole tick of the default estimator with 100, 300, 1000 and 3000 landmarks
 seen per tick (the suite's dense map made denser), at 1 and 2 workers: p50/p99 of the tick,
 the per-stage medians, the speed-up, and a check that the estimates are bit-identical.
-``--map-size``: the per-tick cost with 1,000 and with 10,000 landmarks in the map at the same
-~33 seen per tick (the circle, its map padded at tick 0 with landmarks never seen again).
+``--map-size``: the per-tick cost with 1,000, 10,000 and 100,000 landmarks in the map at the
+same ~33 seen per tick (the circle, its map padded at tick 0 with landmarks never seen again),
+default profile and ``paper``, and the estimator's memory per mapped landmark.
 
     python -m bcmhe_ros.eval.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
     python -m bcmhe_ros.eval.benchmark --dense [--seen 100 300 1000 3000] [--duration 6]
@@ -57,11 +58,13 @@ STAGES = ("bookkeeping", "solve", "covariance", "landmark_blocks")
 solve + covariance spread over the workers)."""
 
 
-def _timed_run(ticks, settings, skip: int):
-    """Per-tick stage times [ms] (ticks after the first ``skip``) and the estimates."""
+def _timed_run(ticks, settings, skip: int, keep: bool = True):
+    """Per-tick stage times [ms] (ticks after the first ``skip``) and the estimates (with
+    ``keep``; else the last only)."""
     times, estimates = {k: [] for k in STAGES + ("total",)}, []
     for tick, e in feed_ticks(ticks, settings):
-        estimates.append((e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances))
+        if keep or tick.k == len(ticks) - 1:
+            estimates.append((e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances))
         if tick.k > skip:
             for key in times:
                 times[key].append(e.timing.get(key, np.nan) * 1e3)
@@ -105,32 +108,61 @@ def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
     return rows
 
 
-def map_size_table(sizes=(1000, 10000), duration: float = 30.0, repeats: int = 2):
+def map_size_table(sizes=(1000, 10000, 100000), profiles=(DEFAULT_PROFILE, "paper"),
+                   duration: float = 30.0, repeats: int = 2):
     """Per-tick cost [ms] (p50, p99) at the same landmarks seen, with ``size`` landmarks in the
     map: the circle's tick 0 also 'sees' size - 100 extra landmarks (unit bearings spread over
-    the circle) that are never seen again; ticks after 2N are timed."""
+    the circle) that are never seen again; ticks after 2N are timed (``timing['total']``, which
+    includes handing out the map with the estimate). Also the estimator's memory per mapped
+    landmark: traced allocations (``tracemalloc``, an untimed run) after 2N + 5 ticks, the
+    difference between the largest and the smallest map over their difference in size."""
     cfg = load_scenario("circle", overrides={"duration": duration})
     ticks = Simulator(cfg, seed=0).run()
-    settings = settings_for_scenario(cfg, max_frame_points=10 ** 6)   # tick 0 holds the pad
-    skip = 2 * settings.horizon + 1
     rows = []
-    for size in sizes:
-        t0 = ticks[0]
-        extra = size - cfg.landmarks.count
-        ang = np.linspace(-np.pi, np.pi, extra, endpoint=False)
-        ids = np.concatenate([t0.bearings.ids, 10 ** 6 + np.arange(extra)])
-        Y = np.concatenate([t0.bearings.bearings, np.stack([np.cos(ang), np.sin(ang)], 1)])
-        first = dataclasses.replace(t0, bearings=dataclasses.replace(t0.bearings, ids=ids,
-                                                                     bearings=Y))
-        feed = [first] + list(ticks[1:])
-        best = None
-        for _ in range(repeats):
-            times, est = _timed_run(feed, settings, skip)
-            best = times["total"] if best is None else np.minimum(best, times["total"])
-        n_map = est[-1][2].shape[0]
-        seen = np.mean([t.bearings.ids.size for t in ticks[skip + 1:]])
-        rows.append((size, n_map, seen, np.percentile(best, 50), np.percentile(best, 99)))
+    for name in profiles:
+        settings = settings_for_scenario(cfg, name, max_frame_points=10 ** 6)  # tick 0: the pad
+        skip = 2 * settings.horizon + 1
+        memory = {}
+        for size in sizes:
+            t0 = ticks[0]
+            extra = size - cfg.landmarks.count
+            ang = np.linspace(-np.pi, np.pi, extra, endpoint=False)
+            ids = np.concatenate([t0.bearings.ids, 10 ** 6 + np.arange(extra)])
+            Y = np.concatenate([t0.bearings.bearings, np.stack([np.cos(ang), np.sin(ang)], 1)])
+            first = dataclasses.replace(t0, bearings=dataclasses.replace(t0.bearings, ids=ids,
+                                                                         bearings=Y))
+            feed = [first] + list(ticks[1:])
+            best = None
+            for _ in range(repeats):
+                times, est = _timed_run(feed, settings, skip, keep=False)
+                best = times["total"] if best is None else np.minimum(best, times["total"])
+            n_map = est[-1][2].shape[0]
+            del est
+            memory[size] = _traced_bytes(feed[:skip + 5], settings)
+            seen = np.mean([t.bearings.ids.size for t in ticks[skip + 1:]])
+            rows.append((name, size, n_map, seen, np.percentile(best, 50),
+                         np.percentile(best, 99)))
+        lo, hi = min(sizes), max(sizes)
+        rows.append((name, "bytes per landmark", (memory[hi] - memory[lo]) / (hi - lo)))
     return rows
+
+
+def _traced_bytes(ticks, settings) -> int:
+    """Bytes allocated and still held while the estimator is at the last of ``ticks``."""
+    import gc
+    import tracemalloc
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        held = 0
+        for i, (_, e) in enumerate(feed_ticks(ticks, settings)):
+            if i == len(ticks) - 1:
+                gc.collect()
+                held = tracemalloc.get_traced_memory()[0] - base
+        return held
+    finally:
+        tracemalloc.stop()
 
 
 def landmark_stage_time(n_landmarks: int, workers: int, repeats: int, settings: EstimatorSettings,
@@ -245,15 +277,24 @@ def main(argv=None):
                       f"{identical} |")
         return 0
     if args.map_size:
-        print("\n## Map size: the same landmarks seen, more in the map (default profile, "
-              "circle, 1 worker; each tick's best of 2 runs)\n")
-        print("| landmarks in the map | seen per tick | p50 [ms] | p99 [ms] |")
-        print("|---|---|---|---|")
+        print("\n## Map size: the same landmarks seen, more in the map (circle, 1 worker; each "
+              "tick's best of 2 runs; per-tick time including the estimate's hand-out)\n")
+        print("| profile | landmarks in the map | seen per tick | p50 [ms] | p99 [ms] | "
+              "p50 / p99 vs the smallest map |")
+        print("|---|---|---|---|---|---|")
         rows = map_size_table()
-        for size, n_map, seen, p50, p99 in rows:
-            print(f"| {n_map} | {seen:.1f} | {p50:.2f} | {p99:.2f} |")
-        print(f"\nratio {rows[-1][1]} / {rows[0][1]}: p50 {rows[-1][3] / rows[0][3]:.2f}x, "
-              f"p99 {rows[-1][4] / rows[0][4]:.2f}x")
+        first, memory = {}, {}
+        for row in rows:
+            if row[1] == "bytes per landmark":
+                memory[row[0]] = row[2]
+                continue
+            name, size, n_map, seen, p50, p99 = row
+            base = first.setdefault(name, (p50, p99))
+            print(f"| {name} | {n_map} | {seen:.1f} | {p50:.2f} | {p99:.2f} | "
+                  f"{p50 / base[0]:.2f}x / {p99 / base[1]:.2f}x |")
+        print()
+        for name, b in memory.items():
+            print(f"{name}: estimator memory per mapped landmark {b:.0f} bytes (tracemalloc)")
         return 0
     print(f"\n## Per visual tick, {args.scenario} (BcdMhe.step wall time)\n")
     print("| profile | N | workers | ticks | landmarks seen per tick (mean) | p50 [ms] | p99 [ms] "

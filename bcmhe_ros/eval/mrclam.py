@@ -22,7 +22,9 @@ and prints them as a params-file snippet for ``run_bag --params-file``.
 the ground truth of the bag: position RMSE, heading RMSE, final landmark error (mean over the
 mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-tick latency
 p50 / p99; beside wheel dead reckoning (the bag's wheel speeds through f_dis from the known
-initial pose, gaps held as the estimator holds them).
+initial pose, gaps held as the estimator holds them). It draws one figure per robot
+(``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
+estimated landmarks) and prints the table.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..bag import run_bag
-from ..bag.evaluate import evaluate_bag
+from ..bag.evaluate import evaluate_bag, final_landmarks
 from ..bag.import_mrclam import format_report, import_mrclam
 from ..bag.mcap_io import read_messages
 from ..core.angles import wrap_angle
@@ -130,8 +132,10 @@ def params_snippet(values: dict) -> str:
     return '\n'.join(lines)
 
 
-def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> dict:
-    """RMSE, heading RMSE, final landmark error, ANEES of the estimates; dead reckoning."""
+def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> tuple:
+    """RMSE, heading RMSE, final landmark error, ANEES of the estimates; dead reckoning.
+    Returns (those numbers, (truth, estimate, dead reckoning) poses (n, 3) of the ticks with
+    truth, the true landmarks, the final estimated ones) for ``plot_robot``."""
     est = {}
     for _topic, _t, msg, _l, _p in read_messages(estimates_path, [topics.ESTIMATE_POSE.name]):
         stamp, pose = conv.pose_from_msg(msg)
@@ -150,6 +154,7 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> d
     D = np.array([dr[index[t]] for t in paired]) - T
     D[:, 2] = wrap_angle(D[:, 2])
     summary = evaluate_bag(estimates_path)
+    tracks = (T, E, D + T, bag_data['landmarks'], final_landmarks(estimates_path))
     return {'ticks': len(paired),
             'position_rmse_m': float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
             'heading_rmse_rad': float(np.sqrt(np.mean(d[:, 2] ** 2))),
@@ -157,7 +162,7 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> d
             'landmarks_scored': summary['landmarks_scored'],
             'anees': float(np.mean(nees)), 'spd': spd,
             'dr_position_rmse_m': float(np.sqrt(np.mean(np.sum(D[:, :2] ** 2, axis=1)))),
-            'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2)))}
+            'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2)))}, tracks
 
 
 def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
@@ -171,10 +176,45 @@ def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[st
                             *overrides])
     estimates = run_bag.default_output(bag)
     result = run_bag.run(bag, estimates, settings, node, with_latency=True)
-    out = score(estimates, read_bag(bag, settings), settings)
+    out, tracks = score(estimates, read_bag(bag, settings), settings)
     out.update(robot=robot, latency_p50_ms=result['latency_p50_ms'],
                latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
+    out['figure'] = plot_robot(os.path.join(out_dir, f'mrclam_r{robot}.png'), robot, out,
+                               *tracks)
     return out
+
+
+def plot_robot(path: str, robot: int, row: dict, truth, estimate, dead_reckoning,
+               true_landmarks: dict, landmarks: dict) -> str:
+    """One robot's figure: true, estimated and dead-reckoned trajectories, the true landmarks
+    and the final estimated map, with the RMSEs in the title (PNG at ``path``)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7.0, 4.6), dpi=110)
+    ax.plot(truth[:, 0], truth[:, 1], color='k', lw=1.0, label='ground truth (Vicon)')
+    ax.plot(dead_reckoning[:, 0], dead_reckoning[:, 1], color='0.6', lw=0.8, ls='--',
+            label=f'wheel dead reckoning ({row["dr_position_rmse_m"]:.2f} m RMSE)')
+    ax.plot(estimate[:, 0], estimate[:, 1], color='tab:blue', lw=0.9,
+            label=f'BCD-MHE estimate ({row["position_rmse_m"]:.2f} m RMSE)')
+    if true_landmarks:
+        xy = np.array(list(true_landmarks.values()))
+        ax.plot(xy[:, 0], xy[:, 1], 'k+', ms=9, mew=1.5, label='landmarks, true')
+    for j, (x, y) in sorted(landmarks.items()):
+        ax.plot(x, y, 'o', color='tab:red', ms=4)
+        ax.annotate(str(j), (x, y), fontsize=7, color='tab:red', xytext=(3, 3),
+                    textcoords='offset points')
+    if landmarks:
+        ax.plot([], [], 'o', color='tab:red', ms=4, label='landmarks, estimated (final)')
+    ax.set_aspect('equal')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    ax.set_title(f'MRCLAM Dataset 6, robot {robot}')
+    ax.legend(fontsize=7, loc='best')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def format_table(rows: list) -> str:

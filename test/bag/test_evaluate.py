@@ -14,7 +14,7 @@ from bcmhe_ros.ros import topics
 
 def estimate(k, pose, landmarks):
     ids = np.array(sorted(landmarks), dtype=np.int64)
-    return TickEstimate(k=k, stamp_ns=k * 100_000_000, pose=np.array(pose, float),
+    return TickEstimate.of_arrays(k=k, stamp_ns=k * 100_000_000, pose=np.array(pose, float),
                         pose_covariance=np.eye(3) * 1e-4, landmark_ids=ids,
                         landmarks=np.array([landmarks[j] for j in ids], float),
                         landmark_covariances=np.broadcast_to(np.eye(2) * 1e-3,

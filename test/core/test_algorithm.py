@@ -107,8 +107,8 @@ def test_landmark_priors_are_the_k_minus_n_snapshot_or_the_initialisation(paper_
         for n, j in enumerate(est.seen_ids.tolist()):
             i = row[j]
             if born[j] <= k - N:
-                np.testing.assert_array_equal(prior_mean[n], start.l_hat[i])
-                np.testing.assert_allclose(prior_info[n], np.linalg.inv(start.P_ll[i]),
+                np.testing.assert_array_equal(prior_mean[n], start.landmarks.means[i])
+                np.testing.assert_allclose(prior_info[n], np.linalg.inv(start.landmarks.covariances[i]),
                                            rtol=1e-12)
                 boundary_checked += born[j] == k - N
             else:

@@ -1,5 +1,6 @@
 """The landmark map: rows in first-seen order, initialisation kept, growth keeps the rows."""
 import numpy as np
+import pytest
 
 from bcmhe_ros.core.landmark_map import LandmarkMap
 
@@ -40,3 +41,65 @@ def test_growth_beyond_the_first_capacity_keeps_every_row():
     np.testing.assert_array_equal(m.means[:, 0], np.arange(50))
     np.testing.assert_array_equal(m.born, np.repeat(np.arange(5), 10))
     np.testing.assert_array_equal(m.covariances[:, 0, 0], np.repeat(np.arange(1, 6), 10))
+
+
+def test_published_snapshots_share_unchanged_chunks_and_never_change():
+    """A snapshot is what the map was when published, however the map changes after it; the
+    next snapshot rebuilds only the chunks of the rows changed (``fresh``)."""
+    from bcmhe_ros.core.landmark_map import CHUNK
+    m = LandmarkMap()
+    n = 3 * CHUNK + 5
+    rows, _ = m.admit(np.arange(100, 100 + n), k=0)
+    m.initialise(rows, np.arange(2 * n, dtype=float).reshape(n, 2),
+                 np.broadcast_to(np.eye(2), (n, 2, 2)))
+    first = m.published()
+    assert first.fresh.tolist() == list(range(n))
+    kept = first.means.copy()
+    m.update(np.array([CHUNK + 1]), np.array([[-1.0, -2.0]]), np.array([3 * np.eye(2)]))
+    rows2, _ = m.admit(np.array([7]), k=1)
+    m.initialise(rows2, np.array([[5.0, 5.0]]), np.array([np.eye(2)]))
+    second = m.published()
+    np.testing.assert_array_equal(first.means, kept)               # unchanged by the update
+    assert not first.means.flags.writeable
+    assert second.fresh.tolist() == list(range(CHUNK, 2 * CHUNK)) + list(range(3 * CHUNK, n + 1))
+    np.testing.assert_array_equal(second.means, m.means)
+    np.testing.assert_array_equal(second.covariances, m.covariances)
+    np.testing.assert_array_equal(second.ids, m.ids)
+    assert second._chunks[0] is first._chunks[0] and second._chunks[2] is first._chunks[2]
+    g_means, g_covs = second.gather(np.array([CHUNK + 1, 0, n]))
+    np.testing.assert_array_equal(g_means, [[-1.0, -2.0], [0.0, 1.0], [5.0, 5.0]])
+    np.testing.assert_array_equal(g_covs[0], 3 * np.eye(2))
+    snap = m.snapshot(np.array([0]))                               # the guard's undo
+    m.update(np.array([0]), np.array([[np.nan, 0.0]]), np.array([np.eye(2)]))
+    rows3, _ = m.admit(np.array([8]), k=2)
+    m.published()
+    m.restore(snap)
+    third = m.published()
+    assert len(third) == n + 1
+    np.testing.assert_array_equal(third.means, m.means)
+
+
+
+@pytest.mark.parametrize("profile_name", ["anchored", "paper", "batch"])
+def test_every_estimate_hands_out_the_map_as_it_was_at_its_tick(profile_name):
+    """Over a run of each method the published map equals the engine's live map after every
+    tick, and an estimate kept from an early tick still holds that tick's map at the end."""
+    from bcmhe_ros.core.estimator import BcdMhe
+    from bcmhe_ros.eval.evaluation import settings_for_scenario
+    from sim_ros import Simulator, load_scenario
+    cfg = load_scenario("circle", {"duration": 4.0})
+    ticks = Simulator(cfg, seed=1).run()
+    with BcdMhe(settings_for_scenario(cfg, profile_name)) as est:
+        y = ticks[0].bearings
+        early = est.start(y.stamp_ns, y.ids, y.bearings)
+        early_means = early.landmarks.copy()
+        for t in ticks[1:]:
+            W = np.stack([w.omega for w in t.odometry])
+            e = est.step(t.bearings.stamp_ns, W, t.inertial.delta, t.bearings.ids,
+                         t.bearings.bearings)
+            live = est.engine.map
+            np.testing.assert_array_equal(e.landmark_ids, live.ids)
+            np.testing.assert_array_equal(e.landmarks, live.means)
+            np.testing.assert_array_equal(e.landmark_covariances, live.covariances)
+        np.testing.assert_array_equal(early.landmarks, early_means)
+        assert len(early.map) < len(e.map)

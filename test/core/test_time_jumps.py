@@ -70,3 +70,25 @@ def test_a_backward_jump_restarts_only_when_asked():
     a, est = run(cfg, recs, reset_on_backward_jump=True)
     assert a.counters['time_jumps'] == 1
     assert [e.k for e in est][30] == 0 and len(est) >= cfg.n_ticks - 1
+
+
+def test_after_a_forward_jump_the_old_timeline_cannot_restart_the_estimator_in_the_past():
+    """Found by the fuzz test: the first bearing frame glitched +1 h (nothing to compare it
+    with, so it starts the estimator at 1 h), the rest of the run rejected as backwards, then
+    two wheel samples +1 h confirm a jump and restart the estimator. A frame of the old
+    timeline after that must not start it again at 1.5 s: estimates stay in time order."""
+    cfg, recs = records()
+    last = next(n for n, (kind, r) in enumerate(recs) if kind == 'b' and r.stamp_ns == 15 * 10 ** 8)
+    recs = recs[:last + 1]                                  # up to the frame at 1.5 s
+    first_b = next(n for n, (kind, _) in enumerate(recs) if kind == 'b')
+    recs[first_b] = ('b', dataclasses.replace(recs[first_b][1],
+                                              stamp_ns=recs[first_b][1].stamp_ns + HOUR))
+    wheels = [n for n, (kind, _) in enumerate(recs) if kind == 'w']
+    for n in wheels[-3:-1]:                                 # two samples confirm the jump
+        recs[n] = ('w', dataclasses.replace(recs[n][1], stamp_ns=recs[n][1].stamp_ns + HOUR))
+    a, est = run(cfg, recs)
+    stamps = [e.stamp_ns for e in est]
+    assert stamps == sorted(stamps) and stamps[0] == recs[first_b][1].stamp_ns
+    assert a.counters['time_jumps'] == 1
+    assert a.counters['bearings_backwards'] >= 1            # the 1.5 s frame, after the jump
+    assert all(s >= HOUR for s in stamps)

@@ -30,7 +30,7 @@ def same_bits(a, b) -> bool:
 
 def estimate(ids, landmarks, covs, pose=(0.5, -0.25, 0.3), stamp_ns=123_456_789_000):
     ids = np.asarray(ids, dtype=np.int64)
-    return TickEstimate(k=3, stamp_ns=stamp_ns, pose=np.array(pose, float),
+    return TickEstimate.of_arrays(k=3, stamp_ns=stamp_ns, pose=np.array(pose, float),
                         pose_covariance=np.array([[1e-4, 2e-5, 3e-6], [2e-5, 2e-4, 4e-6],
                                                   [3e-6, 4e-6, 5e-4]]),
                         landmark_ids=ids, landmarks=np.asarray(landmarks, float).reshape(-1, 2),
