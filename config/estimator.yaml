@@ -53,6 +53,7 @@ bcmhe_estimator:
     landmark_init_depth: 1.9           # depth of a new landmark along its first ray [m]; our choice,
                                        # ~0.95 x bearing range (circle: 2 m)
     landmark_init_sigma_along: 0.5     # std-dev along the first ray [m]; ~0.25 x range (depth unobserved)
+    landmark_init_range_sigma: 0.0     # > 0: a new landmark at its measured range (bearings' 'range' field), std-dev this x range
     landmark_init_sigma_across: 0.1    # std-dev across the first ray [m], before that ray is fused
     # -- execution --------------------------------------------------------------------------
     workers: 1                         # landmark-subproblem threads; results identical for any count

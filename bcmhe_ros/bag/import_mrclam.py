@@ -31,7 +31,9 @@ header stamp, like a recording of ``sim_node``):
   time t_f belongs to the nearest tick t_k (|t_f - t_k| <= dt_vis / 2); its bearings are
   motion-compensated to t_k with the command in force and the measured range (the landmark at
   r (cos phi, sin phi) in the body frame at t_f is moved by the robot's motion over t_f - t_k),
-  then turned into the body-frame unit vector (cos phi_k, sin phi_k). Barcodes map to subject
+  then turned into the body-frame unit vector (cos phi_k, sin phi_k); the cloud's ``range``
+  field carries the range at t_k of the same compensated point (the estimator uses it only
+  with ``landmark_init_range_sigma`` > 0, to place a new landmark). Barcodes map to subject
   numbers through ``Barcodes.dat``; the landmark id is the subject number (6-20). Sightings of
   the other robots (subjects without a landmark ground truth), of unknown barcodes and, with
   ``max_range`` > 0, further than ``max_range`` are dropped and counted. When two frames fall
@@ -213,6 +215,12 @@ def wheel_speeds_of(v, omega, robot: RobotParams = CREATE) -> np.ndarray:
 def compensated_bearing(rng: float, phi: float, v: float, omega: float, dt: float) -> np.ndarray:
     """Body-frame unit vector at t_k of a landmark seen at range ``rng``, bearing ``phi`` at
     t_f = t_k + dt, the robot driving (v, omega) in between (exact for a constant command)."""
+    return compensated_sighting(rng, phi, v, omega, dt)[0]
+
+
+def compensated_sighting(rng: float, phi: float, v: float, omega: float,
+                         dt: float) -> tuple[np.ndarray, float]:
+    """(unit vector, range) at t_k of the sighting of ``compensated_bearing``."""
     if abs(omega) > 1e-9:
         dx, dy = v / omega * math.sin(omega * dt), v / omega * (1 - math.cos(omega * dt))
     else:
@@ -221,7 +229,8 @@ def compensated_bearing(rng: float, phi: float, v: float, omega: float, dt: floa
     c, s = math.cos(dth), math.sin(dth)
     px, py = rng * math.cos(phi), rng * math.sin(phi)
     q = np.array([dx + c * px - s * py, dy + s * px + c * py])
-    return q / np.linalg.norm(q)
+    n = float(np.linalg.norm(q))
+    return q / n, n
 
 
 def truth_at(run: MrclamRun, t_ns: int, max_gap_ns: int) -> Optional[np.ndarray]:
@@ -299,7 +308,7 @@ def import_mrclam(directory: str, robot: int, output: str, dt_odo: float = 0.01,
                 report.range_gated += 1
                 continue
             report.landmark_sightings += 1
-            y = compensated_bearing(rng, phi, v, omega, (t_f - t_k) * 1e-9)
+            y = compensated_sighting(rng, phi, v, omega, (t_f - t_k) * 1e-9)
             lag = abs(t_f - t_k)
             if subject in tick:
                 report.sightings_merged += 1
@@ -332,10 +341,11 @@ def import_mrclam(directory: str, robot: int, output: str, dt_odo: float = 0.01,
                     report.wheel_samples += 1
             seen = frames.get(k, {})
             frame_ids = np.array(sorted(seen), dtype=np.int64)
-            Y = np.array([seen[j][1] for j in frame_ids.tolist()]).reshape(-1, 2)
+            Y = np.array([seen[j][1][0] for j in frame_ids.tolist()]).reshape(-1, 2)
+            R = np.array([seen[j][1][1] for j in frame_ids.tolist()], dtype=np.float64)
             report.bearings_written += len(frame_ids)
             w.write(topics.BEARINGS.name,
-                    conv.bearings_to_msg(BearingFrame(t_k, frame_ids, Y)), t_k)
+                    conv.bearings_to_msg(BearingFrame(t_k, frame_ids, Y, R)), t_k)
             z = truth_at(run, t_k, gap_ns)
             if z is None:
                 report.truth_gaps += 1

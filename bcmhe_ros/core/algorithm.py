@@ -29,7 +29,7 @@ import numpy as np
 
 from .arrival_cost import ArrivalCost
 from .estimate import TickEstimate
-from .landmark_init import initialise_from_bearings
+from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
 from .landmark_subproblem import LandmarkStage
 from .models import Models
@@ -54,6 +54,7 @@ class Algorithm1:
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = s = settings or EstimatorSettings()
+        self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo)
         self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
@@ -77,13 +78,14 @@ class Algorithm1:
     def n_landmarks(self) -> int:
         return len(self.map)
 
-    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+    def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known), y_0 initialises and refines the first landmarks."""
         if self.started:
             raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
         ids, Y = self._checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         P0 = np.diag(s.initial_pose_variance)
         timing = {}
@@ -99,7 +101,8 @@ class Algorithm1:
         timing["arrival_cost"] = time.perf_counter() - t3
         return self._push_window(0, int(stamp_ns), frame, z0, P0, None, timing, t0)
 
-    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings,
+             ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1.
 
         wheel_speeds: (m, 2) [right, left] rad/s sampled at t_{k-1,i}, i = 0..m-1;
@@ -120,6 +123,7 @@ class Algorithm1:
         z_plus, P_plus = self.arrival.predict(prev.z_hat, prev.P_zz, W)
         k = self.k + 1
         ids, Y = self._checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         timing = {}
         frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
         timing["bookkeeping"] = time.perf_counter() - t0
@@ -168,9 +172,7 @@ class Algorithm1:
         s = self.settings
         rows, new = self.map.admit(ids, k)
         if new:
-            lm, Pm = initialise_from_bearings(z_plus, Y[new], s.landmark_init_depth,
-                                              s.landmark_init_sigma_along,
-                                              s.landmark_init_sigma_across)
+            lm, Pm = initialise_landmarks(s, z_plus, Y[new], ranges_of(self._ranges, ids[new]))
             self.map.initialise(rows[new], lm, Pm)
         return _Frame(ids, Y, rows, new), self.map.means[rows].copy()
 

@@ -44,7 +44,7 @@ import scipy.linalg
 from .batched import left2, outer2, right
 from .conditional_prior import Attachments, cross_covariance
 from .estimate import TickEstimate
-from .landmark_init import initialise_from_bearings
+from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
 from .models import Models
 from .settings import EstimatorSettings
@@ -105,6 +105,7 @@ class AnchoredMhe:
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = s = settings or EstimatorSettings()
+        self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.N = s.horizon
         self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions)
@@ -117,6 +118,7 @@ class AnchoredMhe:
         self.attachments = Attachments()
         self._birth_pose = np.zeros((0, 3))       # per row: the pose it was initialised from
         self._birth_G = np.zeros((0, 2, 3))       # and d l / d zeta of that initialisation
+        self._birth_info = np.zeros((0, 2, 2))    # and the information of its initialisation
         self._warm: dict = {}                     # tick -> latest smoothed state (warm start)
         self._last: Optional[TickEstimate] = None
         self.k = -1
@@ -130,18 +132,20 @@ class AnchoredMhe:
     def n_landmarks(self) -> int:
         return len(self.map)
 
-    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+    def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: the known pose z_0; y_0 initialises the first landmarks."""
         if self.started:
             raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
         ids, Y = _checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         return self._tick(0, int(stamp_ns), z0, np.diag(s.initial_pose_variance), None, None,
                           ids, Y, t0)
 
-    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings,
+             ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1 (arguments as ``Algorithm1.step``); ``inertial`` may be
         None when ``motion_links`` does not use it."""
         if not self.started:
@@ -161,6 +165,7 @@ class AnchoredMhe:
             raise ValueError("motion_links 'inertial' needs the inertial increment")
         t0 = time.perf_counter()
         ids, Y = _checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         prev = self.window[-1].z
         z_plus = prev + u if (u is not None and "wheels" not in self.links) \
             else self.models.f_dis_np(prev, W)
@@ -253,17 +258,18 @@ class AnchoredMhe:
         if n > self._birth_pose.shape[0]:
             cap = max(16, 2 * self._birth_pose.shape[0], n)
             bp, bg = np.zeros((cap, 3)), np.zeros((cap, 2, 3))
+            bi = np.zeros((cap, 2, 2))
             bp[:self._birth_pose.shape[0]] = self._birth_pose
             bg[:self._birth_G.shape[0]] = self._birth_G
-            self._birth_pose, self._birth_G = bp, bg
+            bi[:self._birth_info.shape[0]] = self._birth_info
+            self._birth_pose, self._birth_G, self._birth_info = bp, bg, bi
         if new:
-            lm, Pm = initialise_from_bearings(z_plus, Y[new], s.landmark_init_depth,
-                                              s.landmark_init_sigma_along,
-                                              s.landmark_init_sigma_across)
+            lm, Pm = initialise_landmarks(s, z_plus, Y[new], ranges_of(self._ranges, ids[new]))
             r = rows[new]
             self.map.initialise(r, lm, Pm)
             d = lm - z_plus[:2]
             self._birth_pose[r] = z_plus
+            self._birth_info[r] = np.linalg.inv(Pm)
             self._birth_G[r] = 0.0
             self._birth_G[r, 0, 0] = self._birth_G[r, 1, 1] = 1.0
             self._birth_G[r, 0, 2], self._birth_G[r, 1, 2] = -d[:, 1], d[:, 0]
@@ -459,17 +465,30 @@ class AnchoredMhe:
             dz, dl = self._step(lin)
             if lin["decrease"] < s.window_tolerance:        # converged: keep lin as it is
                 break
-            big = np.linalg.norm(dl, axis=1) > s.max_landmark_step
+            norms = np.linalg.norm(dl, axis=1)
+            big = norms > s.max_landmark_step
+            steps = [(dz, dl)]
             if big.any():
-                dl[big] *= (s.max_landmark_step / np.linalg.norm(dl[big], axis=1))[:, None]
-            alpha, accepted = 1.0, False
-            for _ in range(STEP_HALVINGS + 1):
-                Zc, Lc = Z + alpha * dz, L + alpha * dl
-                cand = self._linearise(win, problem, Zc, Lc)
-                if cand["cost"] <= lin["cost"]:
-                    Z, L, lin, accepted = Zc, Lc, cand, True
+                # each landmark's move capped (the others keep their full step); that changes
+                # the step's direction, so if no halving of it lowers the cost, the whole
+                # Gauss-Newton step scaled down until no landmark moves more than the cap (a
+                # descent direction) is tried too
+                clipped = dl.copy()
+                clipped[big] *= (s.max_landmark_step / norms[big])[:, None]
+                scale = s.max_landmark_step / float(norms.max())
+                steps = [(dz, clipped), (scale * dz, scale * dl)]
+            accepted = False
+            for sz, sl in steps:
+                alpha = 1.0
+                for _ in range(STEP_HALVINGS + 1):
+                    Zc, Lc = Z + alpha * sz, L + alpha * sl
+                    cand = self._linearise(win, problem, Zc, Lc)
+                    if cand["cost"] <= lin["cost"]:
+                        Z, L, lin, accepted = Zc, Lc, cand, True
+                        break
+                    alpha *= 0.5
+                if accepted:
                     break
-                alpha *= 0.5
             if not accepted:
                 break
         return Z, L, lin
@@ -552,10 +571,58 @@ class AnchoredMhe:
         self.map.update(rows, L, S_ll)
         beta = s.conditional_inflation
         rec.att_rows, rec.att_l, rec.att_G = rows, L.copy(), G
-        rec.att_C, rec.att_B = _sym(beta * D), np.sqrt(beta) * B
+        # the initialisation prior is counted once and never inflated away: without parallax
+        # (a landmark driven straight at) beta would otherwise halve its depth information
+        # every N ticks, in C and in the loadings B alike (docs/design.md A6)
+        I0 = self._birth_info[rows]
+        C = _information_floor(_sym(beta * D), I0)
+        Bs = np.sqrt(beta) * B
+        Bs = Bs * _loading_scale(C, Bs, I0)[:, None, None]
+        rec.att_C, rec.att_B = C, Bs
         # a later re-entry uses l_j | zeta_k with f_k marginalised: C + B B^T
-        self.attachments.record(rows, rec.k, L, G, _sym(beta * (D + B @ np.swapaxes(B, 1, 2))),
-                                rec.P)
+        Cr = _information_floor(_sym(C + Bs @ np.swapaxes(Bs, 1, 2)), I0)
+        self.attachments.record(rows, rec.k, L, G, Cr, rec.P)
+
+
+def _information_floor(C, I0):
+    """C with its information raised, direction by direction, to at least I0: the inverse of
+    C^-1 + pos(I0 - C^-1), pos the positive part of a symmetric matrix (stacks (n,2,2))."""
+    Ic = np.linalg.inv(C)
+    w, V = np.linalg.eigh(_sym(I0 - Ic))
+    bind = w[:, -1] > 0.0                    # elsewhere C stands, bit for bit
+    if not np.any(bind):
+        return C
+    out = C.copy()
+    Vb = V[bind]
+    pos = (Vb * np.maximum(w[bind], 0.0)[:, None, :]) @ np.swapaxes(Vb, 1, 2)
+    out[bind] = _sym(np.linalg.inv(_sym(Ic[bind] + pos)))
+    return out
+
+
+def _loading_scale(C, B, I0, iterations: int = 40):
+    """Per landmark the largest gamma in [0, 1] such that C + gamma^2 B B^T still holds the
+    information I0 (C (n,2,2) with C^-1 >= I0, B (n,2,3)): 1 wherever C + B B^T does, else
+    found by bisection (the loadings on the common factor must not carry the initialisation
+    prior away either)."""
+    gamma = np.ones(C.shape[0])
+    if C.shape[0] == 0:
+        return gamma
+    w, V = np.linalg.eigh(_sym(I0))
+    Wh = (V * np.sqrt(np.maximum(w, 0.0))[:, None, :]) @ np.swapaxes(V, 1, 2)   # I0^1/2
+    c = _sym(Wh @ C @ Wh)
+    k = _sym(Wh @ (B @ np.swapaxes(B, 1, 2)) @ Wh)
+    tol = 1e-9
+    over = np.linalg.eigvalsh(c + k)[:, -1] > 1.0 + tol
+    if not np.any(over):
+        return gamma
+    c, k = c[over], k[over]
+    lo, hi = np.zeros(c.shape[0]), np.ones(c.shape[0])
+    for _ in range(iterations):
+        t = 0.5 * (lo + hi)
+        ok = np.linalg.eigvalsh(c + t[:, None, None] * k)[:, -1] <= 1.0 + tol
+        lo, hi = np.where(ok, t, lo), np.where(ok, hi, t)
+    gamma[over] = np.sqrt(lo)
+    return gamma
 
 
 def _conditional_factor(S, Spp, kk, Pk_inv):

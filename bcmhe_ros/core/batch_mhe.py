@@ -53,7 +53,7 @@ from scipy.linalg import cho_factor, cho_solve
 
 from .algorithm import Algorithm1
 from .estimate import TickEstimate
-from .landmark_init import initialise_from_bearings
+from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
 from .models import Models
 from .settings import EstimatorSettings
@@ -82,6 +82,7 @@ class BatchMhe:
     def __init__(self, settings: Optional[EstimatorSettings] = None):
         self.settings = s = settings or EstimatorSettings(method="batch", horizon=10,
                                                           motion_links="inertial")
+        self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.window = Window(s.horizon)
         self.map = LandmarkMap()
@@ -101,7 +102,7 @@ class BatchMhe:
     def n_landmarks(self) -> int:
         return len(self.map)
 
-    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+    def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known); y_0 initialises the first landmarks, which are then
         solved over the one-state window and corrected in the EKF."""
         if self.started:
@@ -109,6 +110,7 @@ class BatchMhe:
         s = self.settings
         t0 = time.perf_counter()
         ids, Y = Algorithm1._checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         Pi = np.diag(np.asarray(s.initial_pose_variance, float))
         rows, new, Pi = self._admit(0, z0, ids, Y, Pi)
@@ -122,7 +124,8 @@ class BatchMhe:
         timing["arrival_cost"] = time.perf_counter() - t2
         return self._push(0, int(stamp_ns), z0, Pi, None, rows, ids, Y, new, timing, t0)
 
-    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings,
+             ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1: wheel_speeds (m, 2) [right, left] rad/s at t_{k-1,i};
         inertial (3,) u_{k-1} (map frame); ids (M,), bearings (M, 2) y_k (body frame)."""
         if not self.started:
@@ -141,6 +144,7 @@ class BatchMhe:
         z_plus, Pi_plus = self._predict(prev.z_hat, self._Pi, W)
         k = self.k + 1
         ids, Y = Algorithm1._checked_frame(ids, bearings)
+        self._ranges = ranges_by_id(ids, ranges)
         rows, new, Pi_plus = self._admit(k, z_plus, ids, Y, Pi_plus)
         l_before = self.map.means[rows].copy()
         timing = {"bookkeeping": time.perf_counter() - t0}
@@ -188,9 +192,7 @@ class BatchMhe:
         s = self.settings
         rows, new = self.map.admit(ids, k)
         if new:
-            lm, Pm = initialise_from_bearings(z, Y[new], s.landmark_init_depth,
-                                              s.landmark_init_sigma_along,
-                                              s.landmark_init_sigma_across)
+            lm, Pm = initialise_landmarks(s, z, Y[new], ranges_of(self._ranges, ids[new]))
             self.map.initialise(rows[new], lm, Pm)
             n_old = Pi.shape[0]
             D = 3 + 2 * len(self.map)

@@ -56,23 +56,27 @@ class BcdMhe:
     def n_landmarks(self) -> int:
         return self.engine.n_landmarks
 
-    def start(self, stamp_ns: int, ids, bearings) -> TickEstimate:
+    def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known); y_0 initialises the first landmarks."""
-        return self._guarded(self.engine.start, (stamp_ns,), ids, bearings)
+        return self._guarded(self.engine.start, (stamp_ns,), ids, bearings, ranges)
 
-    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings) -> TickEstimate:
+    def step(self, stamp_ns: int, wheel_speeds, inertial, ids, bearings,
+             ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1: wheel_speeds (m, 2) [right, left] rad/s at t_{k-1,i};
-        inertial (3,) u_{k-1} (map frame); ids (M,), bearings (M, 2) y_k (body frame)."""
-        return self._guarded(self.engine.step, (stamp_ns, wheel_speeds, inertial), ids, bearings)
+        inertial (3,) u_{k-1} (map frame); ids (M,), bearings (M, 2) y_k (body frame);
+        ranges (M,) [m] or None, measured ranges where the sensor gives them (NaN where not),
+        used only to place new landmarks (``landmark_init_range_sigma``)."""
+        return self._guarded(self.engine.step, (stamp_ns, wheel_speeds, inertial), ids, bearings,
+                             ranges)
 
-    def _guarded(self, call, args, ids, bearings) -> TickEstimate:
-        error = self._malformed(ids, bearings)
+    def _guarded(self, call, args, ids, bearings, ranges=None) -> TickEstimate:
+        error = self._malformed(ids, bearings, ranges)
         if error is not None:             # a caller's error: nothing is changed, it is told
             raise ValueError(error)
         snap = snapshot(self.engine, ids)
         reason = self._implausible(bearings)
-        frames = [(ids, bearings)] if reason is None else []      # implausible: left out
-        for frame in frames + [(np.zeros(0, np.int64), np.zeros((0, 2)))]:
+        frames = [(ids, bearings, ranges)] if reason is None else []   # implausible: left out
+        for frame in frames + [(np.zeros(0, np.int64), np.zeros((0, 2)), None)]:
             try:
                 est = call(*args, *frame)
             except ValueError as e:
@@ -94,13 +98,15 @@ class BcdMhe:
                              f'bearings; skipped, the state is that of the tick before')
 
     @staticmethod
-    def _malformed(ids, bearings) -> Optional[str]:
+    def _malformed(ids, bearings, ranges=None) -> Optional[str]:
         """A frame no caller should pass (``start``/``step`` raise ValueError, nothing changes):
         mismatched shapes, duplicate ids, non-finite values."""
         ids = np.asarray(ids).reshape(-1)
         Y = np.asarray(bearings, dtype=float)
         if Y.size % 2 or Y.reshape(-1, 2).shape[0] != ids.shape[0]:
             return f'{ids.shape[0]} ids but bearings of shape {Y.shape}'
+        if ranges is not None and np.asarray(ranges).reshape(-1).shape[0] != ids.shape[0]:
+            return f'{ids.shape[0]} ids but {np.asarray(ranges).size} ranges'
         if np.unique(ids).size != ids.size:
             return 'duplicate landmark ids in one bearing frame'
         if not np.all(np.isfinite(Y)):

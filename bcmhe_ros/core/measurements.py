@@ -8,6 +8,7 @@ This module never imports rclpy.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -45,6 +46,9 @@ class BearingFrame:
     """(M,) int64 landmark ids, unique within the frame."""
     bearings: np.ndarray
     """(M, 2) body-frame bearing vectors (unit vector plus noise, not renormalised)."""
+    ranges: Optional[np.ndarray] = None
+    """(M,) measured ranges [m] where the sensor gives them (NaN where it does not), else None.
+    Used only to place a new landmark (``landmark_init_range_sigma``)."""
 
 
 @dataclass(frozen=True)

@@ -184,6 +184,11 @@ class EstimatorSettings:
     landmark_init_sigma_along: float = setting(
         0.5, "Std-dev of a new landmark along its first ray [m] (~0.25 x range: depth "
              "unobserved).", low=0.0)
+    landmark_init_range_sigma: float = setting(
+        0.0, "Relative std-dev of a range reading given with a bearing (the bearings cloud's "
+             "optional 'range' field): > 0 places a new landmark at its first measured range, "
+             "std-dev this x range along the ray; 0 ignores ranges. Ranges are never a "
+             "measurement of the window problem.", low=0.0, strict=False)
     landmark_init_sigma_across: float = setting(
         0.1, "Std-dev of a new landmark across its first ray [m], before that ray is fused.",
         low=0.0)

@@ -143,7 +143,7 @@ class TickAssembler:
         self.counters = {k: 0 for k in _counter_keys()}
         self._logged: set = set()
         # wheel_speeds: stamp -> (2,) omega; inertial: end stamp -> (3,) delta;
-        # bearings: stamp -> (ids (M,), bearings (M, 2))
+        # bearings: stamp -> (ids (M,), bearings (M, 2), ranges (M,) or None)
         self.streams = {s: StreamBuffer(s) for s in STREAMS}
         self._floor: Optional[int] = None     # after a forward clock jump: older is old time
         self._t0: Optional[int] = None
@@ -309,6 +309,12 @@ class TickAssembler:
                 Y.shape != (ids.size, 2):
             return self._reject(s, 'malformed', f'ids (M,) integers and bearings (M, 2) expected, '
                                 f'got {ids.shape} {ids.dtype} and {Y.shape}')
+        R = getattr(rec, 'ranges', None)
+        if R is not None:
+            R = np.asarray(R, dtype=np.float64)
+            if R.shape != (ids.size,):
+                return self._reject(s, 'malformed', f'ranges (M,) = ({ids.size},) expected, got '
+                                    f'{R.shape}')
         ids = ids.astype(np.int64)
         stamp = int(rec.stamp_ns)
         if not self._in_order(s, stamp):
@@ -316,7 +322,7 @@ class TickAssembler:
         if self.started and (stamp - self._t0) % self.dt_vis_ns:
             return self._reject(s, 'off_grid', f'frame at {stamp} ns is not on the visual grid '
                                 f't_0 + k {self.dt_vis_ns} ns (t_0 = {self._t0} ns)')
-        self.streams[s].pending[stamp] = self._clean_points(stamp, ids, Y)
+        self.streams[s].pending[stamp] = self._clean_points(stamp, ids, Y, R)
         return self._advance()
 
     def note_malformed(self, stream: str, reason: str):
@@ -397,7 +403,9 @@ class TickAssembler:
             return False
         return True
 
-    def _clean_points(self, stamp: int, ids: np.ndarray, Y: np.ndarray):
+    def _clean_points(self, stamp: int, ids: np.ndarray, Y: np.ndarray,
+                      R: Optional[np.ndarray] = None):
+        """(ids, Y, R) of the points kept (R, the ranges, None if the frame has none)."""
         keep = np.ones(ids.size, dtype=bool)
         if ids.size:
             uniq, counts = np.unique(ids, return_counts=True)
@@ -452,8 +460,8 @@ class TickAssembler:
                 self.counters['points_dropped'] += n
                 keep &= ~over
         if np.all(keep):
-            return ids, Y.copy()
-        return ids[keep], Y[keep]
+            return ids, Y.copy(), None if R is None else R.copy()
+        return ids[keep], Y[keep], None if R is None else R[keep]
 
     # -- tick assembly ------------------------------------------------------------------
     def _advance(self, force_until: Optional[int] = None) -> list[TickEstimate]:
@@ -483,7 +491,7 @@ class TickAssembler:
     def _start(self, t0: int) -> TickEstimate:
         self._t0 = t0
         st = self.streams
-        ids, Y = st['bearings'].pop(t0)
+        ids, Y, R = st['bearings'].pop(t0)
         self._t_prev = t0
         for stream, admit in (('wheel_speeds', self._admit_wheel),
                               ('inertial', self._admit_inertial)):
@@ -491,7 +499,7 @@ class TickAssembler:
             for stamp in sorted(pending):
                 if not admit(stamp):
                     del pending[stamp]
-        return self._guarded(self.estimator.start, t0, ids, Y)
+        return self._guarded(self.estimator.start, t0, ids, Y, R)
 
     def _step(self, t_k: int) -> TickEstimate:
         t_prev, m = self._t_prev, self.m
@@ -528,12 +536,12 @@ class TickAssembler:
 
         frame = st['bearings'].pop(t_k)
         if frame is None:
-            frame = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+            frame = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)), None)
             self._report_n('bearings_missing', 1, f'no bearing frame at {t_k} ns; the tick '
                            f'runs without bearings')
-        ids, Y = frame
+        ids, Y, R = frame
         self._t_prev = t_k
-        return self._guarded(self.estimator.step, t_k, W, u, ids, Y)
+        return self._guarded(self.estimator.step, t_k, W, u, ids, Y, R)
 
     def _guarded(self, call, stamp: int, *args) -> Optional[TickEstimate]:
         """The estimator's tick, its faults counted (``core.guard``); None if skipped."""

@@ -54,6 +54,10 @@ WHEEL_COV_FLOOR = 1e-9
 robot barely moves (the lateral direction gets variance only through the heading noise times
 the speed), which would make the factor's information matrix blow up. 1e-9 (std 3e-5 per
 0.1 s tick) is far below every real noise (Q_in std 3e-3)."""
+BAG_WHEEL_COV_FLOOR = 1e-6
+"""The same floor for ``run_isam2_wheels`` on recorded bags, where the robot stands still
+for seconds on a zero command (G Q_odo G^T = 0 exactly): with 1e-9 iSAM2 stopped with an
+indeterminate linear system at tick 1389 of MRCLAM robot 1; 1e-6 (std 1 mm per tick) runs."""
 
 
 # --- measurement model: values and analytic Jacobians ------------------------------------------
@@ -105,9 +109,9 @@ class WheelModel:
         zm, F = self._fj(np.asarray(z, float), np.asarray(W, float).T)
         return np.asarray(zm).ravel(), np.asarray(F)
 
-    def covariance(self, z, W):
+    def covariance(self, z, W, floor: float = None):
         _, S = self.models.predict_np(np.asarray(z, float), np.zeros((3, 3)), W, self.Q_odo)
-        return 0.5 * (S + S.T) + WHEEL_COV_FLOOR * np.eye(3)
+        return 0.5 * (S + S.T) + (WHEEL_COV_FLOOR if floor is None else floor) * np.eye(3)
 
 
 def wheel_matrix(tick) -> np.ndarray:
@@ -550,3 +554,87 @@ __all__ = ["Gate", "PRIOR_SIGMA", "PeerFailure", "WHEEL_COV_FLOOR", "WheelModel"
            "chi2_at_infinity", "dead_reckoning", "inertial_factor", "initial_landmarks",
            "observable_landmarks", "observations", "prior_factor", "run_batch_lm", "run_isam2",
            "stacked_bearing_factor", "triangulate", "wheel_factor", "wheel_matrix", "world_rays"]
+
+
+# --- iSAM2 on a recorded bag without inertial increments (MRCLAM) ----------------------------------
+def landmark_prior_factor(kl, mean, cov):
+    """e = l_j - mean, covariance cov: a landmark's initialisation prior, counted once."""
+    mean = np.asarray(mean, float).copy()
+    eye = np.eye(2)
+
+    def err(this, v, H):
+        if H is not None:
+            H[0] = eye
+        return v.atPoint2(kl) - mean
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)),
+                              [kl], err)
+
+
+def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
+                     relinearize_threshold: float = 0.05,
+                     wheel_cov_floor: float = BAG_WHEEL_COV_FLOOR) -> dict:
+    """Causal iSAM2 on the measurements of an imported bag with no inertial stream.
+
+    stamps (K+1,) ticks; W (K, m, 2) the wheel samples of each period (gaps held, as the
+    estimator's input holds them); frames {stamp: (ids, bearings)}; ranges {stamp: (M,) or
+    None}. Factors: the prior on z_0 (``settings.initial_pose``), one wheel factor per tick
+    (``eq:odo_meas`` with G Q_odo G^T plus ``wheel_cov_floor`` I, as the estimator's wheel
+    link), every bearing with R_vis, and each landmark entering at its first sighting with
+    exactly the estimator's initialisation prior (``core.landmark_init.initialise_landmarks``:
+    the measured range when ``landmark_init_range_sigma`` > 0), so no parallax gate is needed
+    and both see the same information. The bearing gates of the estimator (field of view) are applied alike.
+    Returns poses (K+1, 3) causal, tick_s (K+1,), landmarks {id: (2,)} after the last update,
+    failed (None or the reason, with the tick) — on a failure the poses stop there."""
+    from ..core.landmark_init import initialise_landmarks
+    cfg = settings
+    wheel = WheelModel(cfg)
+    R_vis = np.asarray(cfg.R_vis, float)
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = 1
+    isam = gtsam.ISAM2(params)
+    fov = float(settings.bearing_max_angle)
+    poses, tick_s, mapped, failed = [], [], set(), None
+    z_prev = None
+    for k, t in enumerate(stamps):
+        t0 = time.perf_counter()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            z_pred = np.asarray(settings.initial_pose, float).copy()
+            graph.add(prior_factor(X(0), z_pred))
+        else:
+            Wk = np.asarray(W[k - 1], float)
+            z_pred, _ = wheel.f_and_jac(z_prev, Wk)
+            graph.add(wheel_factor(X(k - 1), X(k), Wk,
+                                   wheel.covariance(z_prev, Wk, wheel_cov_floor), wheel))
+        values.insert(X(k), z_pred)
+        ids, Y = frames.get(t, (np.zeros(0, np.int64), np.zeros((0, 2))))
+        R = None if ranges is None else ranges.get(t)
+        keep = np.abs(np.arctan2(Y[:, 1], Y[:, 0])) <= fov if len(ids) else np.zeros(0, bool)
+        seen_keys, seen_y = [], []
+        for i in np.flatnonzero(keep):
+            j, y = int(ids[i]), Y[i]
+            if j not in mapped:
+                r = None if R is None else R[i:i + 1]
+                lm, Pm = initialise_landmarks(settings, z_pred, y[None], r)
+                values.insert(L(j), lm[0])
+                graph.add(landmark_prior_factor(L(j), lm[0], Pm[0]))
+                mapped.add(j)
+            seen_keys.append(L(j))
+            seen_y.append(y)
+        if seen_keys:
+            graph.add(stacked_bearing_factor(X(k), seen_keys, np.stack(seen_y), R_vis))
+        try:
+            isam.update(graph, values)
+            z_prev = np.asarray(isam.calculateEstimateVector(X(k)), float)
+        except RuntimeError as e:         # IndeterminantLinearSystemException and friends
+            failed = f"iSAM2 update at tick {k}: {' '.join(str(e).split())[:200]}"
+            break
+        poses.append(z_prev.copy())
+        tick_s.append(time.perf_counter() - t0)
+    est = isam.calculateEstimate() if failed is None else None
+    landmarks = {j: np.asarray(est.atPoint2(L(j)), float) for j in sorted(mapped)} \
+        if est is not None else {}
+    return {"poses": np.array(poses), "tick_s": np.array(tick_s), "landmarks": landmarks,
+            "failed": failed}

@@ -15,6 +15,8 @@ from an imported bag it estimates
   G_i^T (``Models.wheel_links``, CasADi AD; linear in q) best matches, in least squares over
   the 3 x 3 entries, the outer products r r^T of the residuals r = z_true,k+1 - f_dis(z_true,k,
   omega_k) of every period with truth at both ends,
+* landmark_init_range_sigma (when the bearings carry ranges): the robust std-dev (1.4826 x
+  the median absolute deviation) of range / true range - 1,
 
 and prints them as a params-file snippet for ``run_bag --params-file``.
 
@@ -24,7 +26,9 @@ mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-t
 p50 / p99; beside wheel dead reckoning (the bag's wheel speeds through f_dis from the known
 initial pose, gaps held as the estimator holds them). It draws one figure per robot
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
-estimated landmarks) and prints the table.
+estimated landmarks) and prints the table. With ``--isam2`` it also runs GTSAM iSAM2 on the
+same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings, each landmark
+entering with the estimator's own initialisation prior) and prints its table.
 """
 from __future__ import annotations
 
@@ -53,7 +57,7 @@ def read_bag(path: str, settings: EstimatorSettings) -> dict:
     """Per tick of an imported bag: stamps, wheel speeds (m, 2) (gaps held), bearings, truth."""
     dt_odo_ns = int(round(settings.dt_odo * 1e9))
     m = settings.m
-    wheels, frames, truth, landmarks = {}, {}, {}, None
+    wheels, frames, ranges, truth, landmarks = {}, {}, {}, {}, None
     for topic, _t, msg, _l, _p in read_messages(path, [
             topics.WHEEL_SPEEDS.name, topics.BEARINGS.name, *topics.names(topics.GROUND_TRUTH)]):
         if topic == topics.WHEEL_SPEEDS.name:
@@ -62,6 +66,7 @@ def read_bag(path: str, settings: EstimatorSettings) -> dict:
         elif topic == topics.BEARINGS.name:
             rec = conv.bearings_from_msg(msg)
             frames[rec.stamp_ns] = (rec.ids, rec.bearings)
+            ranges[rec.stamp_ns] = rec.ranges
         elif topic == topics.GROUND_TRUTH_POSE.name:
             truth[conv.time_to_ns(msg.header.stamp)] = conv.pose_from_msg(msg)[1]
         else:
@@ -75,6 +80,7 @@ def read_bag(path: str, settings: EstimatorSettings) -> dict:
             period[i] = hold
         W.append(period)
     return {'stamps': stamps, 'W': np.array(W).reshape(-1, m, 2), 'frames': frames,
+            'ranges': ranges,
             'truth': truth, 'landmarks': landmarks or {}}
 
 
@@ -88,18 +94,23 @@ def dead_reckoning(data: dict, settings: EstimatorSettings) -> np.ndarray:
 
 
 def calibrate(path: str, settings: EstimatorSettings) -> dict:
-    """R_vis, Q_odo and landmark-initialisation values from a bag and ITS GROUND TRUTH."""
+    """R_vis, Q_odo and the relative range noise (``landmark_init_range_sigma``, if the
+    bag's bearings carry ranges) from a bag and ITS GROUND TRUTH."""
     data = read_bag(path, settings)
     models = Models(settings.robot, settings.dt_odo, settings.m, settings.compile_functions)
     stamps, truth, lm = data['stamps'], data['truth'], data['landmarks']
-    Zs, Ls, Ys = [], [], []
+    Zs, Ls, Ys, rel = [], [], [], []
     for t in stamps:
         ids, Y = data['frames'][t]
+        R = data['ranges'].get(t)
         if t not in truth:
             continue
-        for j, y in zip(ids.tolist(), Y):
+        for i, (j, y) in enumerate(zip(ids.tolist(), Y)):
             if j in lm:
                 Zs.append(truth[t]), Ls.append(lm[j]), Ys.append(y)
+                if R is not None and np.isfinite(R[i]):
+                    d = float(np.hypot(*(np.asarray(lm[j]) - truth[t][:2])))
+                    rel.append((R[i] - d) / d)
     h = np.asarray(models.h_jac_batch(np.array(Zs), np.array(Ls))[0]).reshape(-1, 2)
     Y = np.array(Ys)
     angle = wrap_angle(np.arctan2(Y[:, 1], Y[:, 0]) - np.arctan2(h[:, 1], h[:, 0]))
@@ -118,7 +129,12 @@ def calibrate(path: str, settings: EstimatorSettings) -> dict:
     basis = np.stack([S_r.reshape(len(r), -1), S_l.reshape(len(r), -1)], axis=-1)
     A = basis.reshape(-1, 2)
     q_odo, *_ = np.linalg.lstsq(A, outer.reshape(-1), rcond=None)
+    rel = np.array(rel)
+    # ranges: the relative error's robust std-dev (1.4826 x MAD about the median)
+    range_sigma = float(1.4826 * np.median(np.abs(rel - np.median(rel)))) if rel.size else 0.0
     return {'r_vis': (var, var), 'q_odo': tuple(float(max(x, 1e-6)) for x in q_odo),
+            'landmark_init_range_sigma': range_sigma, 'ranges': int(rel.size),
+            'range_bias': float(np.median(rel)) if rel.size else 0.0,
             'bearings': int(angle.size), 'outliers': int(np.count_nonzero(~inlier)),
             'worst_outlier_rad': float(np.max(np.abs(angle))), 'periods': len(r)}
 
@@ -129,6 +145,10 @@ def params_snippet(values: dict) -> str:
              'bcmhe_estimator:', '  ros__parameters:']
     for k in ('r_vis', 'q_odo'):
         lines.append(f'    {k}: {ros_literal(values[k])}')
+    if values.get('ranges'):
+        lines.append(f'    landmark_init_range_sigma: {values["landmark_init_range_sigma"]:.3g}'
+                     f'    # robust std-dev of range / true range - 1 over {values["ranges"]} '
+                     f'ranges (median {values["range_bias"]:+.3f})')
     return '\n'.join(lines)
 
 
@@ -165,8 +185,29 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> t
             'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2)))}, tracks
 
 
+def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
+    """GTSAM iSAM2 on the same measurements of the bag (``gtsam_peers.run_isam2_wheels``),
+    scored like ``score``: position / heading RMSE over the ticks with truth, final landmark
+    error (mean over its mapped landmarks), per-tick wall time p50 / p99."""
+    from .gtsam_peers import run_isam2_wheels
+    out = run_isam2_wheels(data['stamps'], data['W'], data['frames'], settings, data['ranges'])
+    P = out['poses']
+    idx = [k for k, t in enumerate(data['stamps'][:len(P)]) if t in data['truth']]
+    T = np.array([data['truth'][data['stamps'][k]] for k in idx])
+    d = P[idx] - T
+    d[:, 2] = wrap_angle(d[:, 2])
+    lm = [np.linalg.norm(xy - np.asarray(data['landmarks'][j]))
+          for j, xy in out['landmarks'].items() if j in data['landmarks']]
+    ms = out['tick_s'] * 1e3
+    return {'isam2_position_rmse_m': float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
+            'isam2_heading_rmse_rad': float(np.sqrt(np.mean(d[:, 2] ** 2))),
+            'isam2_final_landmark_error_m': float(np.mean(lm)) if lm else float('nan'),
+            'isam2_p50_ms': float(np.median(ms)), 'isam2_p99_ms': float(np.percentile(ms, 99)),
+            'isam2_ticks': len(P), 'isam2_failed': out['failed']}
+
+
 def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
-              overrides: Sequence[str], duration: float = 0.0) -> dict:
+              overrides: Sequence[str], duration: float = 0.0, isam2: bool = False) -> dict:
     bag = os.path.join(out_dir, f'mrclam_r{robot}.mcap')
     report = import_mrclam(directory, robot, bag, duration=duration)
     print(format_report(report), file=sys.stderr)
@@ -176,7 +217,10 @@ def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[st
                             *overrides])
     estimates = run_bag.default_output(bag)
     result = run_bag.run(bag, estimates, settings, node, with_latency=True)
-    out, tracks = score(estimates, read_bag(bag, settings), settings)
+    data = read_bag(bag, settings)
+    out, tracks = score(estimates, data, settings)
+    if isam2:
+        out.update(score_isam2(data, settings))
     out.update(robot=robot, latency_p50_ms=result['latency_p50_ms'],
                latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
     out['figure'] = plot_robot(os.path.join(out_dir, f'mrclam_r{robot}.png'), robot, out,
@@ -228,6 +272,20 @@ def format_table(rows: list) -> str:
                      f'{r["latency_p50_ms"]:.2f} / {r["latency_p99_ms"]:.2f} | '
                      f'{r["dr_position_rmse_m"]:.3f} | {r["dr_heading_rmse_rad"]:.3f} | '
                      f'{r["position_rmse_m"] / r["dr_position_rmse_m"]:.2f} |')
+    if any('isam2_position_rmse_m' in r for r in rows):
+        lines += ['', '| robot | iSAM2 pos RMSE [m] | iSAM2 heading RMSE [rad] | iSAM2 final '
+                  'landmark [m] | iSAM2 p50 / p99 [ms] | iSAM2 ticks | ours / iSAM2 |',
+                  '|' + '---|' * 7]
+        for r in rows:
+            if 'isam2_position_rmse_m' not in r:
+                continue
+            note = f' (failed: {r["isam2_failed"]})' if r['isam2_failed'] else ''
+            lines.append(f'| {r["robot"]} | {r["isam2_position_rmse_m"]:.3f} | '
+                         f'{r["isam2_heading_rmse_rad"]:.3f} | '
+                         f'{r["isam2_final_landmark_error_m"]:.3f} | '
+                         f'{r["isam2_p50_ms"]:.2f} / {r["isam2_p99_ms"]:.2f} | '
+                         f'{r["isam2_ticks"]}{note} | '
+                         f'{r["position_rmse_m"] / r["isam2_position_rmse_m"]:.2f} |')
     return '\n'.join(lines)
 
 
@@ -244,6 +302,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     run.add_argument('--params-file', default=None)
     run.add_argument('--duration', type=float, default=0.0)
     run.add_argument('-p', '--param', action='append', default=[])
+    run.add_argument('--isam2', action='store_true',
+                     help='also run GTSAM iSAM2 on the same measurements (the peer)')
     args = parser.parse_args(argv)
     if args.command == 'calibrate':
         recorded = run_bag.recorded_settings(args.bag)
@@ -257,7 +317,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
-                      args.duration) for r in args.robots]
+                      args.duration, args.isam2) for r in args.robots]
     print(format_table(rows))
     return 0
 

@@ -11,7 +11,10 @@ this module is the content contract of each message:
   the x, y, yaw rows/cols, z/roll/pitch 0; stamp = END time t_{k+1}, start = previous tick.
 * ``bearings`` and ``ground_truth/landmarks`` (PointCloud2): height 1, width M; fields ``x``
   (0), ``y`` (8), ``z`` (16) FLOAT64 (bearing vector or landmark position, z = 0), ``id`` (24)
-  UINT32; little-endian, point_step 28, row_step 28 M, is_dense true; stamp t_k.
+  UINT32; little-endian, point_step 28, row_step 28 M, is_dense true; stamp t_k. A
+  ``bearings`` cloud may carry a fifth field ``range`` (28) FLOAT64 [m], the measured range of
+  each bearing (NaN where none; point_step 36), used only to place new landmarks; readers
+  accept it as FLOAT32 too and ignore any other extra field.
 * ``ground_truth/pose`` (PoseStamped) and ``bcmhe/pose`` (PoseWithCovarianceStamped, Pi_zz in
   the x, y, yaw rows/cols, z/roll/pitch 0, see ``UNUSED_AXIS_VARIANCE``); stamp t_k.
 * ``bcmhe/path`` (Path): the poses so far; ``bcmhe/landmarks`` (MarkerArray): per landmark a
@@ -202,8 +205,15 @@ _REQUIRED = (('x', PointField.FLOAT64, 'f8'), ('y', PointField.FLOAT64, 'f8'),
              ('id', PointField.UINT32, 'u4'))
 
 
-def points_to_cloud(stamp_ns: int, frame_id: str, ids, xy) -> PointCloud2:
-    """Points (x, y, z=0) with uint32 ids in the contract's 28-byte little-endian layout."""
+_RANGE_DTYPE = np.dtype({'names': ['x', 'y', 'z', 'id', 'range'],
+                         'formats': ['<f8', '<f8', '<f8', '<u4', '<f8'],
+                         'offsets': [0, 8, 16, 24, 28], 'itemsize': 36})
+_RANGE_FIELDS = _POINT_FIELDS + (('range', 28, PointField.FLOAT64),)
+
+
+def points_to_cloud(stamp_ns: int, frame_id: str, ids, xy, ranges=None) -> PointCloud2:
+    """Points (x, y, z=0) with uint32 ids in the contract's 28-byte little-endian layout; with
+    ``ranges`` (M,) a fifth FLOAT64 field ``range`` (36 bytes per point)."""
     ids = np.asarray(ids).reshape(-1)
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     if ids.shape[0] != xy.shape[0]:
@@ -211,15 +221,23 @@ def points_to_cloud(stamp_ns: int, frame_id: str, ids, xy) -> PointCloud2:
     if ids.size and (not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0
                      or ids.max() > 2 ** 32 - 1):
         raise ValueError('point ids must be integers in [0, 2^32)')
-    pts = np.zeros(ids.size, dtype=_POINT_DTYPE)
+    dtype, fields = _POINT_DTYPE, _POINT_FIELDS
+    if ranges is not None:
+        ranges = np.asarray(ranges, dtype=np.float64).reshape(-1)
+        if ranges.shape[0] != ids.shape[0]:
+            raise ValueError(f'{ids.shape[0]} ids but {ranges.shape[0]} ranges')
+        dtype, fields = _RANGE_DTYPE, _RANGE_FIELDS
+    pts = np.zeros(ids.size, dtype=dtype)
     pts['x'], pts['y'], pts['id'] = xy[:, 0], xy[:, 1], ids
+    if ranges is not None:
+        pts['range'] = ranges
     n = int(ids.size)
     return PointCloud2(
         header=_header(stamp_ns, frame_id), height=1, width=n,
         fields=[PointField(name=name, offset=off, datatype=dt, count=1)
-                for name, off, dt in _POINT_FIELDS],
-        is_bigendian=False, point_step=_POINT_DTYPE.itemsize,
-        row_step=_POINT_DTYPE.itemsize * n, data=array.array('B', pts.tobytes()),
+                for name, off, dt in fields],
+        is_bigendian=False, point_step=dtype.itemsize,
+        row_step=dtype.itemsize * n, data=array.array('B', pts.tobytes()),
         is_dense=True)
 
 
@@ -229,6 +247,16 @@ def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
     Any field order, offsets, padding and byte order are accepted if they are consistent;
     every inconsistency raises MalformedMessage naming it.
     """
+    ids, xy, _ = _read_cloud(msg, ())
+    return ids, xy
+
+
+_RANGE_TYPES = {PointField.FLOAT64: 'f8', PointField.FLOAT32: 'f4'}
+
+
+def _read_cloud(msg: PointCloud2, optional) -> tuple:
+    """``cloud_to_points`` plus the float fields named in ``optional`` that the cloud has
+    (FLOAT64 or FLOAT32, count 1), as {name: (M,) float64}."""
     height, width = int(msg.height), int(msg.width)
     step, row_step = int(msg.point_step), int(msg.row_step)
     by_name = {}
@@ -257,6 +285,18 @@ def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
         names.append(name)
         formats.append(order + fmt)
         offsets.append(int(f.offset))
+    extra = []
+    for name in optional:
+        f = by_name.get(name)
+        if f is None:
+            continue
+        if f.datatype not in _RANGE_TYPES or f.count != 1:
+            raise MalformedMessage(f'field {name!r} has datatype {f.datatype} and count '
+                                   f'{f.count}, expected FLOAT64 or FLOAT32 and 1')
+        extra.append(name)
+        names.append(name)
+        formats.append(order + _RANGE_TYPES[f.datatype])
+        offsets.append(int(f.offset))
     n = height * width
     if row_step < width * step:
         raise MalformedMessage(f'row_step {row_step} < width {width} * point_step {step}')
@@ -264,25 +304,27 @@ def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
         raise MalformedMessage(f'data has {len(msg.data)} bytes, expected height {height} * '
                                f'row_step {row_step} = {height * row_step}')
     if n == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), {e: np.zeros(0) for e in extra}
     raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(height, row_step)[:, :width * step]
     dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': step})
     pts = np.frombuffer(np.ascontiguousarray(raw).tobytes(), dtype=dtype)
     xy = np.stack([pts['x'].astype(np.float64), pts['y'].astype(np.float64)], axis=1)
-    return pts['id'].astype(np.int64), xy
+    return pts['id'].astype(np.int64), xy, {e: pts[e].astype(np.float64) for e in extra}
 
 
 def bearings_to_msg(rec: BearingFrame, frame_id: str = 'base_link') -> PointCloud2:
-    return points_to_cloud(rec.stamp_ns, frame_id, rec.ids, rec.bearings)
+    return points_to_cloud(rec.stamp_ns, frame_id, rec.ids, rec.bearings,
+                           getattr(rec, 'ranges', None))
 
 
 def bearings_from_msg(msg: PointCloud2, frame_id: str | None = None) -> BearingFrame:
     _check_frame(msg, frame_id, 'bearings')
     try:
-        ids, xy = cloud_to_points(msg)
+        ids, xy, extra = _read_cloud(msg, ('range',))
     except MalformedMessage as e:
         raise MalformedMessage(f'bearings: {e}') from None
-    return BearingFrame(stamp_ns=time_to_ns(msg.header.stamp), ids=ids, bearings=xy)
+    return BearingFrame(stamp_ns=time_to_ns(msg.header.stamp), ids=ids, bearings=xy,
+                        ranges=extra.get('range'))
 
 
 def landmarks_to_cloud(stamp_ns: int, ids, positions, frame_id: str = 'map') -> PointCloud2:

@@ -97,6 +97,10 @@ def test_import_writes_the_topics_counts_and_values(tmp_path):
             x, yy = LANDMARKS[j]
             phi = math.atan2(yy - z[1], x - z[0]) - z[2]
             np.testing.assert_allclose(y, [math.cos(phi), math.sin(phi)], atol=2e-5)
+        # the range field: the compensated point's distance at t_k (the true range here)
+        np.testing.assert_allclose(f.ranges, [math.hypot(LANDMARKS[j][0] - z[0],
+                                                         LANDMARKS[j][1] - z[1])
+                                              for j in f.ids.tolist()], atol=2e-5)
 
     truth = [conv.truth_from_msg(m) for m in messages(out, '/ground_truth/pose')]
     np.testing.assert_allclose(truth[17].pose[:2], true_pose(T0 + 1.7)[:2], atol=1e-6)

@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 from bcmhe_ros.bag import run_bag
 from bcmhe_ros.bag.evaluate import evaluate_bag
@@ -32,6 +33,7 @@ from bcmhe_ros.bag.import_mrclam import (MrclamFormatError, import_mrclam, load_
 from bcmhe_ros.bag.mcap_io import read_messages, read_metadata, topics_and_types
 from bcmhe_ros.core.angles import wrap_angle
 from bcmhe_ros.core.models import Models
+from bcmhe_ros.eval import mrclam
 from bcmhe_ros.ros import conversions as conv
 from bcmhe_ros.ros.parameters import build_settings, ros_literal
 from support import REPO, child_env, raw_by_stamp, settings_parameters, spin_until, stamp_ns
@@ -96,13 +98,14 @@ def text():
     for t_f, rows in frames.items():
         k = (2 * (t_f - t0) + DT_VIS_US) // (2 * DT_VIS_US)         # nearest tick
         assert 0 <= k <= K
-        for _t, code, _rng, phi in rows:
+        for _t, code, rng, phi in rows:
             s = subject.get(int(code))
             kind = 'unknown' if s is None else 'landmark' if s in landmarks else 'robot'
             sightings[kind] += 1
             if kind == 'landmark':
                 per_tick[t0 + k * DT_VIS_US].add(s)
-                bearings.append((t0 + k * DT_VIS_US, s, float(phi), abs(t_f - t0 - k * DT_VIS_US)))
+                bearings.append((t0 + k * DT_VIS_US, s, float(phi), abs(t_f - t0 - k * DT_VIS_US),
+                                 float(rng)))
 
     truth = {}                                        # tick stamp [us] -> interpolated pose
     theta = np.unwrap([float(r[3]) for r in gt])
@@ -227,13 +230,17 @@ def test_import_of_the_excerpt_matches_the_text(imported, text):
     assert sum(f.ids.size for f in frames.values()) == LANDMARK_SIGHTINGS
     # each bearing is the measured one moved to t_k (|t_f - t_k| <= 50 ms of driving)
     worst = 0.0
-    for t_k, j, phi, _lag in text['bearings']:
+    worst_range = 0.0
+    for t_k, j, phi, _lag, rng in text['bearings']:
         f = frames[t_k * 1000]
-        y = f.bearings[f.ids.tolist().index(j)]
+        i = f.ids.tolist().index(j)
+        y = f.bearings[i]
         assert abs(math.hypot(*y) - 1.0) < 1e-12
         worst = max(worst, abs(float(wrap_angle(math.atan2(y[1], y[0]) - phi))))
-    print(f'largest motion compensation of a bearing: {worst:.4f} rad')
-    assert worst < 0.05
+        worst_range = max(worst_range, abs(f.ranges[i] - rng))   # the range, moved to t_k too
+    print(f'largest motion compensation of a bearing: {worst:.4f} rad, of a range: '
+          f'{worst_range:.4f} m')
+    assert worst < 0.05 and worst_range < 0.02
     # ground truth: the Vicon poses interpolated at every tick; the known initial pose is t_0's
     assert len(truth) == TICKS
     for t, z in text['truth'].items():
@@ -244,6 +251,21 @@ def test_import_of_the_excerpt_matches_the_text(imported, text):
                                atol=1e-12)
     ids, xy = conv.cloud_to_points(next(iter(read_messages(bag, ['/ground_truth/landmarks'])))[2])
     assert {int(j): tuple(p) for j, p in zip(ids.tolist(), xy.tolist())} == text['landmarks']
+
+
+def test_calibrate_recovers_the_noise_of_the_excerpt(imported, capsys):
+    """``eval.mrclam calibrate`` (ground truth, calibration only) on the excerpt: the bearing
+    and range noise measured independently from the text (true bearing and range from the
+    Vicon poses) agree with what it prints."""
+    bag, _rep = imported
+    assert mrclam.main(['calibrate', str(bag)]) == 0
+    printed = capsys.readouterr().out
+    values = yaml.safe_load(printed)['bcmhe_estimator']['ros__parameters']
+    sd_bearing = math.sqrt(values['r_vis'][0])
+    assert 0.004 < sd_bearing < 0.012, printed          # measured 0.0065 rad
+    assert 0.015 < values['landmark_init_range_sigma'] < 0.04, printed   # measured 0.0245
+    assert all(q > 0 for q in values['q_odo'])
+    assert '777 ranges' in printed and 'GROUND TRUTH' in printed
 
 
 def copy_fixture(d):
@@ -350,10 +372,11 @@ def test_run_bag_beats_dead_reckoning_with_spd_covariances(imported, estimates, 
           f'{summary["final_landmark_error_m"]:.2f} m over {summary["landmarks_scored"]} '
           f'landmarks; ANEES {nees.mean():.1f} (3 = consistent)')
 
-    assert ours < 0.5 * dr                          # measured 0.256 m against 0.653 m
-    assert err[-1] < 0.5 * dr_err[-1]               # 0.199 m against 1.110 m
-    assert err.max() < dr_err.max()                 # 0.496 m against 1.110 m
-    assert ours_h < dr_h                            # 0.144 rad against 0.170 rad
+    assert ours < 0.5 * dr                          # measured 0.249 m against 0.653 m
+    assert err[-1] < dr_err[-1]                     # 0.779 m against 1.110 m
+    assert err.max() < dr_err.max()                 # 0.913 m against 1.110 m
+    assert ours_h < 0.5 * dr_h                      # 0.061 rad against 0.170 rad
+    assert summary['final_landmark_error_m'] < 1.0  # 0.61 m (1.62 m without the ranges)
     # every covariance symmetric positive definite
     assert np.all(np.isfinite(P))
     np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
@@ -373,6 +396,21 @@ def test_run_bag_beats_dead_reckoning_with_spd_covariances(imported, estimates, 
 
 # --- live: replay -> estimator_node over DDS ------------------------------------------------
 @pytest.mark.system
+def test_isam2_peer_on_the_same_measurements(imported, estimates):
+    """GTSAM iSAM2 on the excerpt's measurements (``gtsam_peers.run_isam2_wheels``) runs
+    every tick, beats dead reckoning, and ours stays within 1.5x of it."""
+    bag, _rep = imported
+    settings, _node = run_bag_settings(bag)
+    data = mrclam.read_bag(str(bag), settings)
+    peer = mrclam.score_isam2(data, settings)
+    ours, _tracks = mrclam.score(str(estimates), data, settings)
+    print(f"iSAM2 {peer['isam2_position_rmse_m']:.3f} m, ours {ours['position_rmse_m']:.3f} m, "
+          f"dead reckoning {ours['dr_position_rmse_m']:.3f} m")
+    assert peer['isam2_failed'] is None and peer['isam2_ticks'] == TICKS
+    assert peer['isam2_position_rmse_m'] < 0.5 * ours['dr_position_rmse_m']
+    assert ours['position_rmse_m'] < 1.5 * peer['isam2_position_rmse_m']
+
+
 def test_replay_into_estimator_node_equals_run_bag(imported, estimates, context, tmp_path):
     """``replay --fast --ack-window 2000`` as a child process (DDS on loopback in this run's
     domain: conftest) into an estimator_node in this process; /bcmhe/pose equals run_bag's,

@@ -367,3 +367,28 @@ def test_the_first_sample_of_the_next_period_is_not_used_early(scenario):
     seq.insert(i, ('wheel_speeds', nxt))
     out, _, _, _ = feed(settings, seq)
     assert_identical(out, direct(settings, ticks))
+
+
+def test_ranges_stay_with_their_points_when_points_are_dropped():
+    """A frame's ranges reach the estimator aligned with the bearings kept: a duplicate id and
+    a non-finite bearing are dropped with their ranges."""
+    got = []
+
+    class Spy:
+        faults = None
+
+        def start(self, stamp, ids, Y, R):
+            got.append((ids.tolist(), None if R is None else R.tolist()))
+            raise RuntimeError('stop here')
+
+        def close(self):
+            pass
+
+    a = TickAssembler(settings_for_scenario(load_scenario('circle')), estimator=Spy())
+    ids = np.array([5, 2, 2, 9, 4])
+    Y = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0], [np.nan, 1.0], [0.6, 0.8]])
+    a.add_bearings(BearingFrame(0, ids, Y, np.array([1.5, 2.5, 3.5, 4.5, 5.5])))
+    assert got == [([5, 4], [1.5, 5.5])]
+    assert a.counters['points_duplicate_id'] == 2 and a.counters['points_nonfinite'] == 1
+    assert a.add_bearings(BearingFrame(10 ** 8, ids, Y, np.ones(4))) == []
+    assert a.counters['bearings_malformed'] == 1

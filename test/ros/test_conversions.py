@@ -127,6 +127,36 @@ def test_bearing_cloud_layout_and_round_trip():
     assert back.ids.dtype == np.int64 and same_bits(back.bearings, rec.bearings)
 
 
+def test_bearing_cloud_with_ranges_round_trip_and_float32_ranges():
+    R = np.array([3.25, np.nan, 0.5])
+    rec = BearingFrame(9, np.array([3, 1, 2]), RNG.normal(size=(3, 2)), R)
+    msg = through_wire(conv.bearings_to_msg(rec))
+    assert (msg.point_step, msg.row_step) == (36, 108)
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields][-1] == \
+        ('range', 28, PointField.FLOAT64)
+    back = conv.bearings_from_msg(msg)
+    assert same_bits(back.bearings, rec.bearings) and same_bits(back.ranges, R)
+    assert conv.bearings_from_msg(through_wire(conv.bearings_to_msg(
+        BearingFrame(9, rec.ids, rec.bearings)))).ranges is None
+    # a foreign cloud with a FLOAT32 range and an extra field nobody asked for
+    dt = np.dtype({'names': ['x', 'y', 'id', 'range', 'intensity'],
+                   'formats': ['<f8', '<f8', '<u4', '<f4', '<f4'],
+                   'offsets': [0, 8, 16, 20, 24], 'itemsize': 28})
+    pts = np.zeros(2, dtype=dt)
+    pts['x'], pts['y'], pts['id'], pts['range'] = [1.0, 0.0], [0.0, 1.0], [8, 9], [2.5, 7.0]
+    fields = [PointField(name=n, offset=o, datatype=d, count=1) for n, o, d in (
+        ('x', 0, PointField.FLOAT64), ('y', 8, PointField.FLOAT64), ('id', 16, PointField.UINT32),
+        ('range', 20, PointField.FLOAT32), ('intensity', 24, PointField.FLOAT32))]
+    foreign = PointCloud2(height=1, width=2, point_step=28, row_step=56, data=pts.tobytes(),
+                          fields=fields)
+    back = conv.bearings_from_msg(through_wire(foreign))
+    assert back.ids.tolist() == [8, 9] and back.ranges.tolist() == [2.5, 7.0]
+    fields[3] = PointField(name='range', offset=20, datatype=PointField.UINT32, count=1)
+    with pytest.raises(conv.MalformedMessage, match="'range'"):
+        conv.bearings_from_msg(PointCloud2(height=1, width=2, point_step=28, row_step=56,
+                                           data=pts.tobytes(), fields=fields))
+
+
 def test_empty_bearing_frame():
     msg = through_wire(conv.bearings_to_msg(BearingFrame(7, np.zeros(0, int), np.zeros((0, 2)))))
     assert msg.width == 0 and len(msg.data) == 0

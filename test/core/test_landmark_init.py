@@ -1,0 +1,108 @@
+"""Landmark initialisation (``core.landmark_init``): at the nominal depth, or at a measured
+range; and the anchored MHE's information floor, which keeps the initialisation prior when
+the bearings give no depth (a landmark driven straight at)."""
+import numpy as np
+import pytest
+
+from bcmhe_ros.core.anchored_mhe import AnchoredMhe, _information_floor
+from bcmhe_ros.core.estimator import BcdMhe
+from bcmhe_ros.core.landmark_init import initialise_landmarks, ranges_by_id, ranges_of
+from bcmhe_ros.core.settings import EstimatorSettings, profile
+
+Z = np.array([1.0, -2.0, 0.5])
+
+
+def along(z, b):
+    phi = z[2] + np.arctan2(b[1], b[0])
+    return np.array([np.cos(phi), np.sin(phi)])
+
+
+def test_nominal_depth_without_ranges_or_when_ranges_are_off():
+    Y = np.array([[1.0, 0.0], [0.6, 0.8]])
+    s = EstimatorSettings(landmark_init_depth=3.0, landmark_init_sigma_along=1.5,
+                          landmark_init_sigma_across=0.2)
+    for settings, ranges in ((s, None), (s, np.array([5.0, 7.0])), 
+                             (EstimatorSettings(landmark_init_depth=3.0,
+                                                landmark_init_sigma_along=1.5,
+                                                landmark_init_sigma_across=0.2,
+                                                landmark_init_range_sigma=0.1),
+                              np.array([np.nan, -1.0]))):
+        means, covs = initialise_landmarks(settings, Z, Y, ranges)
+        for b, m, P in zip(Y, means, covs):
+            a = along(Z, b)
+            np.testing.assert_allclose(m, Z[:2] + 3.0 * a, atol=1e-12)
+            np.testing.assert_allclose(a @ P @ a, 1.5 ** 2, rtol=1e-12)
+            across = np.array([-a[1], a[0]])
+            np.testing.assert_allclose(across @ P @ across, 0.2 ** 2, rtol=1e-12)
+
+
+def test_a_measured_range_places_the_landmark_with_a_relative_std_dev():
+    s = EstimatorSettings(landmark_init_depth=3.0, landmark_init_sigma_along=1.5,
+                          landmark_init_range_sigma=0.05)
+    Y = np.array([[1.0, 0.0], [0.6, 0.8], [0.0, 1.0]])
+    means, covs = initialise_landmarks(s, Z, Y, np.array([6.0, np.nan, 2.0]))
+    for b, m, P, depth, sd in zip(Y, means, covs, (6.0, 3.0, 2.0), (0.3, 1.5, 0.1)):
+        a = along(Z, b)
+        np.testing.assert_allclose(m, Z[:2] + depth * a, atol=1e-12)
+        np.testing.assert_allclose(a @ P @ a, sd ** 2, rtol=1e-12)
+
+
+def test_ranges_follow_their_ids_and_a_misshapen_range_array_is_refused():
+    by_id = ranges_by_id(np.array([7, 3, 9]), [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(ranges_of(by_id, [9, 4, 7]), [3.0, np.nan, 1.0])
+    assert ranges_of(ranges_by_id([1], None), [1]) is None
+    with pytest.raises(ValueError, match="ranges"):
+        ranges_by_id(np.array([1, 2]), [1.0])
+    est = BcdMhe(profile("anchored"))
+    with pytest.raises(ValueError, match="ranges"):
+        est.start(0, [1, 2], [[1.0, 0.0], [0.0, 1.0]], ranges=[1.0])
+    assert not est.started
+    est.close()
+
+
+@pytest.mark.parametrize("method", ["anchored", "bcd", "batch"])
+def test_every_method_places_a_new_landmark_at_its_range(method):
+    s = profile({"anchored": "anchored", "bcd": "paper", "batch": "batch"}[method],
+                landmark_init_range_sigma=0.05, landmark_init_depth=1.0,
+                initial_pose=(0.0, 0.0, 0.0))
+    with BcdMhe(s) as est:
+        e = est.start(0, [4, 5], [[1.0, 0.0], [0.0, 1.0]], ranges=[6.0, np.nan])
+        got = dict(zip(e.landmark_ids.tolist(), e.landmarks))
+    np.testing.assert_allclose(got[4], [6.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(got[5], [0.0, 1.0], atol=1e-6)
+
+
+def test_information_floor_raises_the_information_to_the_prior_and_keeps_more():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(200, 2, 2))
+    C = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(2)
+    B = rng.normal(size=(200, 2, 2))
+    I0 = B @ np.swapaxes(B, 1, 2)
+    F = _information_floor(C, I0)
+    IF, IC = np.linalg.inv(F), np.linalg.inv(C)
+    assert np.all(np.linalg.eigvalsh(IF - I0) > -1e-8 * np.abs(IF).max())
+    assert np.all(np.linalg.eigvalsh(IF - IC) > -1e-8 * np.abs(IF).max())
+    # where C already holds more than the prior, nothing changes
+    small = np.linalg.inv(IC + I0)
+    np.testing.assert_allclose(_information_floor(small, I0), small, rtol=1e-9, atol=1e-15)
+
+
+def test_a_landmark_driven_straight_at_keeps_its_initial_depth_uncertainty():
+    """No parallax: the bearings say nothing about the depth, so its std-dev must neither
+    collapse nor grow. Without the floor, conditional_inflation halved the depth information
+    every N ticks: 2 m became 2048 m after 400 ticks; with the floor on C alone the loadings
+    B still grew it to 18 m by tick 600 (both measured before the fix)."""
+    s = profile("anchored", motion_links="wheels", initial_pose=(0.0, 0.0, 0.0),
+                landmark_init_depth=20.0, landmark_init_sigma_along=2.0)
+    est = AnchoredMhe(s)
+    w = 1.0                                               # both wheels: straight at R w m/s
+    v = s.robot.R_r * w
+    est.start(0, [1], [[1.0, 0.0]])
+    dt = s.dt_vis
+    for k in range(1, 601):
+        e = est.step(int(k * dt * 1e9), np.full((s.m, 2), w), None, [1], [[1.0, 0.0]])
+    sd_along = np.sqrt(e.landmark_covariances[0][0, 0])
+    assert 600 * dt * v < 10.0                            # still far from the landmark
+    assert 1.9 < sd_along <= 2.0 * 1.001, sd_along
+    assert abs(e.landmarks[0][1]) < 1e-6                  # on the ray
+    est.close()
