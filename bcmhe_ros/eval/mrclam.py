@@ -28,7 +28,10 @@ initial pose, gaps held as the estimator holds them). It draws one figure per ro
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
 estimated landmarks) and prints the table. With ``--isam2`` it also runs GTSAM iSAM2 on the
 same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings, each landmark
-entering with the estimator's own initialisation prior) and prints its table.
+entering with the estimator's own initialisation prior) and prints its table. With
+``--calibrate-each`` each robot's r_vis, q_odo and range noise come from ``calibrate`` on its
+own bag (its ground truth: calibration only, as a user calibrates their robot) instead of the
+params file.
 """
 from __future__ import annotations
 
@@ -206,21 +209,42 @@ def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
             'isam2_ticks': len(P), 'isam2_failed': out['failed']}
 
 
+def calibrated_overrides(bag: str, params_file: Optional[str]) -> list:
+    """``-p`` overrides r_vis, q_odo and landmark_init_range_sigma from ``calibrate`` on this
+    bag (ITS GROUND TRUTH: calibration only, as a user calibrates their own robot)."""
+    recorded = run_bag.recorded_settings(bag)
+    settings, _node, _u = build_settings(
+        params_file, None, [f'{k}:={ros_literal(v)}' for k, v in recorded.items()])
+    values = calibrate(bag, settings)
+    out = [f'r_vis:={ros_literal(list(values["r_vis"]))}',
+           f'q_odo:={ros_literal(list(values["q_odo"]))}']
+    if values['ranges'] and settings.landmark_init_range_sigma > 0:
+        sigma = float(values['landmark_init_range_sigma'])
+        out.append(f'landmark_init_range_sigma:={ros_literal(sigma)}')
+    return out
+
+
 def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
-              overrides: Sequence[str], duration: float = 0.0, isam2: bool = False) -> dict:
+              overrides: Sequence[str], duration: float = 0.0, isam2: bool = False,
+              calibrate_each: bool = False) -> dict:
     bag = os.path.join(out_dir, f'mrclam_r{robot}.mcap')
     report = import_mrclam(directory, robot, bag, duration=duration)
     print(format_report(report), file=sys.stderr)
     recorded = run_bag.recorded_settings(bag)
+    calibrated = calibrated_overrides(bag, params_file) if calibrate_each else []
+    if calibrated:
+        print(f'robot {robot}: calibrated against its ground truth: {" ".join(calibrated)}',
+              file=sys.stderr)
     settings, node, _unknown = build_settings(
         params_file, None, [*(f'{k}:={ros_literal(v)}' for k, v in recorded.items()),
-                            *overrides])
+                            *calibrated, *overrides])
     estimates = run_bag.default_output(bag)
     result = run_bag.run(bag, estimates, settings, node, with_latency=True)
     data = read_bag(bag, settings)
     out, tracks = score(estimates, data, settings)
     if isam2:
         out.update(score_isam2(data, settings))
+    out.update(calibrated=calibrated)
     out.update(robot=robot, latency_p50_ms=result['latency_p50_ms'],
                latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
     out['figure'] = plot_robot(os.path.join(out_dir, f'mrclam_r{robot}.png'), robot, out,
@@ -304,6 +328,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     run.add_argument('-p', '--param', action='append', default=[])
     run.add_argument('--isam2', action='store_true',
                      help='also run GTSAM iSAM2 on the same measurements (the peer)')
+    run.add_argument('--calibrate-each', action='store_true',
+                     help='calibrate r_vis, q_odo and the range noise on each robot against '
+                          'ITS GROUND TRUTH first (calibration only), then run with them')
     args = parser.parse_args(argv)
     if args.command == 'calibrate':
         recorded = run_bag.recorded_settings(args.bag)
@@ -317,7 +344,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
-                      args.duration, args.isam2) for r in args.robots]
+                      args.duration, args.isam2, args.calibrate_each) for r in args.robots]
     print(format_table(rows))
     return 0
 

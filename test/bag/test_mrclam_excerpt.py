@@ -268,6 +268,25 @@ def test_calibrate_recovers_the_noise_of_the_excerpt(imported, capsys):
     assert '777 ranges' in printed and 'GROUND TRUTH' in printed
 
 
+def test_run_with_calibrate_each_uses_the_robots_own_calibration(tmp_path, capsys):
+    """``mrclam run --calibrate-each`` (30 s of the excerpt): the values ``calibrate`` finds
+    on the robot's own bag are the ones the estimator ran with (its recorded settings)."""
+    out = tmp_path / 'run'
+    assert mrclam.main(['run', str(FIXTURE), '--robots', '3', '--out', str(out), '--params-file',
+                        str(PARAMS), '--calibrate-each', '--duration', '30']) == 0
+    printed = capsys.readouterr()
+    assert 'calibrated against its ground truth' in printed.err
+    bag = out / 'mrclam_r3.mcap'
+    settings, _node = run_bag_settings(bag)
+    values = mrclam.calibrate(str(bag), settings)
+    used = json.loads(read_metadata(out / 'mrclam_r3.estimates.mcap')['bcmhe_ros']['settings'])
+    assert used['r_vis'] == list(values['r_vis']) != list(settings.r_vis)
+    assert used['q_odo'] == list(values['q_odo'])
+    assert used['landmark_init_range_sigma'] == values['landmark_init_range_sigma']
+    row = [line for line in printed.out.splitlines() if line.startswith('| 3 |')]
+    assert len(row) == 1 and float(row[0].split('|')[-2]) < 1.0     # measured 0.83x
+
+
 def copy_fixture(d):
     d.mkdir()
     for f in FIXTURE.glob('*.dat.gz'):
