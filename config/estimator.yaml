@@ -65,7 +65,7 @@ bcmhe_estimator:
     base_frame: "base_link"            # frame expected on wheel_speeds and bearings (REP-103)
     path_max_length: 0                 # poses kept in bcmhe/path; 0 = all
     ellipse_sigma: 2.0                 # k of the k-sigma landmark ellipses; 2.0 holds 86.5% in 2D
-    visualization_period: 0.0          # [s, wall] 0.0 = path/markers after every tick; T = at most every T s
+    visualization_period: 0.0          # [s, wall; run_bag: stamp] 0.0 = path/markers after every tick; T = at most every T s
     visualization_budget: 0.2          # (0, 1] fraction of wall time path/markers may take when the node is behind
     diagnostics_period: 1.0            # [s, wall] period of /diagnostics (also sent at shutdown)
     stall_timeout: 2.0                 # [s, wall] give up on missing data after this long; 0.0 = never

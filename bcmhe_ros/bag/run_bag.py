@@ -10,8 +10,10 @@ the data, ``flush()``es it (the live node does that after ``stall_timeout``). Ev
 messages come from ``ros.estimate_messages.EstimateOutputs``, the code the live node publishes
 with, so for the same input the messages are byte-identical to the node's: ``/bcmhe/pose``
 per tick; ``/bcmhe/path`` and ``/bcmhe/landmarks`` after every input that produced ticks
-(the node with ``visualization_period`` 0.0; the throttled mode depends on wall time and is
-not reproduced). At the end one ``/diagnostics`` status (``bcmhe_estimator: inputs and
+(the node with ``visualization_period`` 0.0). With ``visualization_period`` T > 0 they are
+drawn at most every T s of *stamp* time (the live node counts wall time) and always for the
+last estimate: the path is republished whole, so on a 15-min run (8,800 ticks) drawing every
+tick writes ~1 GB and takes most of the run's time (MRCLAM: ``config/mrclam.yaml`` sets 1.0). At the end one ``/diagnostics`` status (``bcmhe_estimator: inputs and
 ticks``, hardware_id ``run_bag``) with the counters.
 
 OUTPUT (default: INPUT with ``.estimates.mcap``) holds those four topics with the types and
@@ -147,6 +149,15 @@ def run(input_path: str, output_path: str, settings: EstimatorSettings, node: di
             stamp, data = tf_from_pose_msg(topic, msg)
             writer.write(topics.TF.name, data, log_time, log_time)
 
+        period_ns = int(round(node['visualization_period'] * 1e9))
+        drawn = {'at': None, 'pending': None}
+
+        def draw(est):
+            path, markers = outputs.visualization(est)
+            writer.write(path_topic, path, est.stamp_ns, est.stamp_ns)
+            writer.write(landmarks_topic, markers, est.stamp_ns, est.stamp_ns)
+            drawn.update(at=est.stamp_ns, pending=None)
+
         def emit(estimates):
             nonlocal last_stamp
             latencies.extend(float(e.timing.get('total', math.nan)) for e in estimates)
@@ -157,9 +168,11 @@ def run(input_path: str, output_path: str, settings: EstimatorSettings, node: di
                 writer.write(pose_topic, msg, stamp, stamp)
                 write_tf(pose_topic, msg, stamp)
             if last is not None:
-                path, markers = outputs.visualization(last)
-                writer.write(path_topic, path, last.stamp_ns, last.stamp_ns)
-                writer.write(landmarks_topic, markers, last.stamp_ns, last.stamp_ns)
+                if period_ns and drawn['at'] is not None and \
+                        last.stamp_ns - drawn['at'] < period_ns:
+                    drawn['pending'] = last        # drawn later, or at the end of the data
+                else:
+                    draw(last)
             if estimates:
                 last_stamp = estimates[-1].stamp_ns
 
@@ -174,6 +187,8 @@ def run(input_path: str, output_path: str, settings: EstimatorSettings, node: di
             received[topic] += 1
             emit(feed.add_topic(topic, msg))
         emit(assembler.flush())
+        if drawn['pending'] is not None:           # the final map and path, always
+            draw(drawn['pending'])
         if last_stamp is not None:
             writer.write(diagnostics_topic, outputs.diagnostics(
                 assembler, last_stamp, topics.ESTIMATOR_NODE, hardware_id=HARDWARE_ID),

@@ -599,11 +599,17 @@ def _information_floor(C, I0):
     return out
 
 
-def _loading_scale(C, B, I0, iterations: int = 40):
+def _loading_scale(C, B, I0, tol: float = 1e-9):
     """Per landmark the largest gamma in [0, 1] such that C + gamma^2 B B^T still holds the
-    information I0 (C (n,2,2) with C^-1 >= I0, B (n,2,3)): 1 wherever C + B B^T does, else
-    found by bisection (the loadings on the common factor must not carry the initialisation
-    prior away either)."""
+    information I0 (C (n,2,2) with C^-1 >= I0, B (n,2,3)): 1 wherever C + B B^T does (the
+    loadings on the common factor must not carry the initialisation prior away either).
+
+    In the whitened frame c = I0^1/2 C I0^1/2, k = I0^1/2 B B^T I0^1/2 the condition is
+    E - t k >= 0 with E = (1 + tol) I - c and t = gamma^2; its eigenvalues fall with t, so the
+    largest t is the first root of the quadratic det(E - t k) = det(k) t^2 - b t + det(E),
+    b = tr(adj(E) k), taken in the cancellation-free form 2 det(E) / (b + sqrt(b^2 - 4 det(k)
+    det(E))). Closed form, one vectorised pass (test/core/test_landmark_init.py checks it
+    against a bisection)."""
     gamma = np.ones(C.shape[0])
     if C.shape[0] == 0:
         return gamma
@@ -611,17 +617,20 @@ def _loading_scale(C, B, I0, iterations: int = 40):
     Wh = (V * np.sqrt(np.maximum(w, 0.0))[:, None, :]) @ np.swapaxes(V, 1, 2)   # I0^1/2
     c = _sym(Wh @ C @ Wh)
     k = _sym(Wh @ (B @ np.swapaxes(B, 1, 2)) @ Wh)
-    tol = 1e-9
-    over = np.linalg.eigvalsh(c + k)[:, -1] > 1.0 + tol
+    E = (1.0 + tol) * np.eye(2) - c - k                  # at t = 1
+    tr, det = E[:, 0, 0] + E[:, 1, 1], E[:, 0, 0] * E[:, 1, 1] - E[:, 0, 1] * E[:, 1, 0]
+    over = (det < 0.0) | (tr < 0.0)                      # E - k not positive semidefinite
     if not np.any(over):
         return gamma
     c, k = c[over], k[over]
-    lo, hi = np.zeros(c.shape[0]), np.ones(c.shape[0])
-    for _ in range(iterations):
-        t = 0.5 * (lo + hi)
-        ok = np.linalg.eigvalsh(c + t[:, None, None] * k)[:, -1] <= 1.0 + tol
-        lo, hi = np.where(ok, t, lo), np.where(ok, hi, t)
-    gamma[over] = np.sqrt(lo)
+    E = (1.0 + tol) * np.eye(2) - c
+    dE = np.maximum(E[:, 0, 0] * E[:, 1, 1] - E[:, 0, 1] ** 2, 0.0)
+    dk = np.maximum(k[:, 0, 0] * k[:, 1, 1] - k[:, 0, 1] ** 2, 0.0)
+    b = E[:, 0, 0] * k[:, 1, 1] + E[:, 1, 1] * k[:, 0, 0] - 2.0 * E[:, 0, 1] * k[:, 0, 1]
+    root = np.sqrt(np.maximum(b * b - 4.0 * dk * dE, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(b + root > 0.0, 2.0 * dE / (b + root), 1.0)
+    gamma[over] = np.sqrt(np.clip(t, 0.0, 1.0))
     return gamma
 
 

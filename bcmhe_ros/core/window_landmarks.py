@@ -94,7 +94,10 @@ class LandmarkBlocks:
         single = build_landmark_block(self.W)
         # Z (input 1) and S_V (input 9) are shared by the chunk; H_zz, g_z, cost are summed.
         mapped = single.map(f"landmark_block_chunk_{CHUNK}", "serial", CHUNK, [1, 9], [3, 4, 5])
-        self._chunk, = NativeFunction.many([mapped], compile_functions)
+        # a whole block in one compiled call (the Python between calls holds the GIL: per
+        # chunk of 16 it was ~15 us against ~65 us of compiled work)
+        whole = single.map(f"landmark_block_{BLOCK}", "serial", BLOCK, [1, 9], [3, 4, 5])
+        self._chunk, self._block = NativeFunction.many([mapped, whole], compile_functions)
         self.workers = int(workers)
         self._pool = ThreadPoolExecutor(max_workers=self.workers,
                                         thread_name_prefix="bcmhe_window") \
@@ -194,16 +197,29 @@ class PackedLandmarks:
         out_base = np.array([a.ctypes.data for a in outs], dtype=np.int64)
         out_step = np.array([a[0].nbytes * (CHUNK if a.shape[0] == Lp else 1) for a in outs],
                             dtype=np.int64)
-        chunk = self.blocks._chunk
+        chunk, whole = self.blocks._chunk, self.blocks._block
         call = getattr(chunk, "call_addresses", None)
         (YY, AA, EE, L0, GG, SCC, ZA, FF, BB, Sv), LX, Zc = self._keep, self.LX, self.Zc
+        if call is not None:                    # every chunk's addresses, in one pass
+            c_all = np.arange(n_chunks)[:, None]
+            ins_at = (in_base + c_all * in_step).tolist()
+            outs_at = (out_base + c_all * out_step).tolist()
+            call_block = whole.call_addresses
+            full = n_chunks // BLOCK_CHUNKS     # blocks of BLOCK_CHUNKS whole chunks
+            for blk in range(full):             # a block's sums go to its first chunk's row
+                H_zz[blk * BLOCK_CHUNKS + 1:(blk + 1) * BLOCK_CHUNKS] = 0.0
+                g_z[blk * BLOCK_CHUNKS + 1:(blk + 1) * BLOCK_CHUNKS] = 0.0
+                cost[blk * BLOCK_CHUNKS + 1:(blk + 1) * BLOCK_CHUNKS] = 0.0
 
         def run(span):
             for blk in span:
+                if call is not None and blk < full:
+                    c = blk * BLOCK_CHUNKS
+                    call_block(ins_at[c], outs_at[c])
                 for c in range(blk * BLOCK_CHUNKS, min(n_chunks, (blk + 1) * BLOCK_CHUNKS)):
                     if call is not None:
-                        call((in_base + c * in_step).tolist(),
-                             (out_base + c * out_step).tolist())
+                        if blk >= full:
+                            call(ins_at[c], outs_at[c])
                         continue
                     a, b = c * CHUNK, (c + 1) * CHUNK      # no compiler: CasADi's VM
                     chunk.call_into(

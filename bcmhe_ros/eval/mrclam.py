@@ -26,8 +26,9 @@ mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-t
 p50 / p99; beside wheel dead reckoning (the bag's wheel speeds through f_dis from the known
 initial pose, gaps held as the estimator holds them). It draws one figure per robot
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
-estimated landmarks) and prints the table. With ``--isam2`` it also runs GTSAM iSAM2 on the
-same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings, each landmark
+estimated landmarks), keeps each robot's row in ``<out>/mrclam_r<r>.json`` as it finishes,
+and prints the table (also ``<out>/mrclam_table.md``). With ``--isam2`` it also runs GTSAM
+iSAM2 on the same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings, each landmark
 entering with the estimator's own initialisation prior) and prints its table. With
 ``--calibrate-each`` each robot's r_vis, q_odo and range noise come from ``calibrate`` on its
 own bag (its ground truth: calibration only, as a user calibrates their robot) instead of the
@@ -36,6 +37,7 @@ params file.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from typing import Optional, Sequence
@@ -249,7 +251,14 @@ def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[st
                latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
     out['figure'] = plot_robot(os.path.join(out_dir, f'mrclam_r{robot}.png'), robot, out,
                                *tracks)
+    with open(os.path.join(out_dir, f'mrclam_r{robot}.json'), 'w') as f:
+        json.dump(out, f, indent=1, default=_plain)     # kept as each robot finishes
+    print(f'robot {robot}: ' + format_table([out]).split('\n')[2], file=sys.stderr)
     return out
+
+
+def _plain(value):
+    return value.item() if isinstance(value, np.generic) else str(value)
 
 
 def plot_robot(path: str, robot: int, row: dict, truth, estimate, dead_reckoning,
@@ -259,7 +268,7 @@ def plot_robot(path: str, robot: int, row: dict, truth, estimate, dead_reckoning
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7.0, 4.6), dpi=110)
+    fig, ax = plt.subplots(figsize=(8.0, 4.6), dpi=110)
     ax.plot(truth[:, 0], truth[:, 1], color='k', lw=1.0, label='ground truth (Vicon)')
     ax.plot(dead_reckoning[:, 0], dead_reckoning[:, 1], color='0.6', lw=0.8, ls='--',
             label=f'wheel dead reckoning ({row["dr_position_rmse_m"]:.2f} m RMSE)')
@@ -278,7 +287,7 @@ def plot_robot(path: str, robot: int, row: dict, truth, estimate, dead_reckoning
     ax.set_xlabel('x [m]')
     ax.set_ylabel('y [m]')
     ax.set_title(f'MRCLAM Dataset 6, robot {robot}')
-    ax.legend(fontsize=7, loc='best')
+    ax.legend(fontsize=7, loc='upper left', bbox_to_anchor=(1.02, 1.0))   # off the map
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -345,7 +354,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
                       args.duration, args.isam2, args.calibrate_each) for r in args.robots]
-    print(format_table(rows))
+    table = format_table(rows)
+    with open(os.path.join(args.out, 'mrclam_table.md'), 'w') as f:
+        f.write(table + '\n')
+    print(table)
     return 0
 
 

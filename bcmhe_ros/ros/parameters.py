@@ -51,8 +51,9 @@ NODE_PARAMETERS = (
                   'in 2D the k-sigma ellipse holds 1 - exp(-k^2/2) of the mass (2.0: 86.5%).',
                   _finite_at_least(0.0, True), '> 0'),
     NodeParameter('visualization_period', 0.0, 'bcmhe/path and bcmhe/landmarks: 0.0 = after '
-                  'every tick; T > 0 = at most every T s (wall time), which keeps a node fed '
-                  'faster than real time from spending its time on markers.',
+                  'every tick; T > 0 = at most every T s (wall time; run_bag: stamp time, and '
+                  'always the last estimate), which keeps a node fed faster than real time '
+                  'from spending its time on markers.',
                   _finite_at_least(0.0, False), '>= 0'),
     NodeParameter('visualization_budget', 0.2, 'When the node is behind (a message waited '
                   'longer than dt_vis in the queue, or bearing frames wait), bcmhe/path and '

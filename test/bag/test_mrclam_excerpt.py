@@ -285,6 +285,10 @@ def test_run_with_calibrate_each_uses_the_robots_own_calibration(tmp_path, capsy
     assert used['landmark_init_range_sigma'] == values['landmark_init_range_sigma']
     row = [line for line in printed.out.splitlines() if line.startswith('| 3 |')]
     assert len(row) == 1 and float(row[0].split('|')[-2]) < 1.0     # measured 0.83x
+    kept = json.loads((out / 'mrclam_r3.json').read_text())         # the row, kept on disk
+    assert kept['robot'] == 3 and kept['calibrated'][0].startswith('r_vis:=')
+    assert float(row[0].split('|')[3]) == pytest.approx(kept['position_rmse_m'], abs=5e-4)
+    assert row[0] in (out / 'mrclam_table.md').read_text().splitlines()
 
 
 def copy_fixture(d):

@@ -17,7 +17,12 @@ HERE = Path(__file__).resolve().parent
 GOLDEN = HERE.parent / 'data' / 'golden.npz'
 RUNS = {'anchored': dict(), 'paper': dict(), 'consistent': dict()}
 SCENARIO, SEED, DURATION = 'circle', 5, 6.0
-TOLERANCE = dict(rtol=1e-12, atol=1e-12)
+TOLERANCE = dict(rtol=1e-7, atol=1e-7)
+"""Rounding differs between CPUs (OpenBLAS picks its kernels by CPU) and grows through the
+nonlinear solves: the stored run, made on another machine, differs here by up to 1.5e-9 (m,
+consistent's landmarks), 1.8e-11 for the default's poses; 1e-12 failed on a new machine. 1e-7
+is 60x that and far below what a change of the estimator moves (conditional_inflation 2.01
+instead of 2: poses 2.5e-5 m, landmarks 8.5e-4 m)."""
 
 
 def run(profile_name: str) -> dict:

@@ -4,7 +4,7 @@ the bearings give no depth (a landmark driven straight at)."""
 import numpy as np
 import pytest
 
-from bcmhe_ros.core.anchored_mhe import AnchoredMhe, _information_floor
+from bcmhe_ros.core.anchored_mhe import AnchoredMhe, _information_floor, _loading_scale
 from bcmhe_ros.core.estimator import BcdMhe
 from bcmhe_ros.core.landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from bcmhe_ros.core.settings import EstimatorSettings, profile
@@ -85,6 +85,42 @@ def test_information_floor_raises_the_information_to_the_prior_and_keeps_more():
     # where C already holds more than the prior, nothing changes
     small = np.linalg.inv(IC + I0)
     np.testing.assert_allclose(_information_floor(small, I0), small, rtol=1e-9, atol=1e-15)
+
+
+def _loading_scale_by_bisection(C, B, I0, iterations=60):
+    """The definition of _loading_scale, solved the slow way (largest gamma in [0, 1] with
+    lambda_max(I0^1/2 (C + gamma^2 B B^T) I0^1/2) <= 1 + 1e-9)."""
+    w, V = np.linalg.eigh(I0)
+    Wh = (V * np.sqrt(w)[:, None, :]) @ np.swapaxes(V, 1, 2)
+    c, k = Wh @ C @ Wh, Wh @ (B @ np.swapaxes(B, 1, 2)) @ Wh
+    lo, hi = np.zeros(C.shape[0]), np.ones(C.shape[0])
+    full = np.linalg.eigvalsh(c + k)[:, -1] <= 1.0 + 1e-9
+    for _ in range(iterations):
+        t = 0.5 * (lo + hi)
+        ok = np.linalg.eigvalsh(c + t[:, None, None] * k)[:, -1] <= 1.0 + 1e-9
+        lo, hi = np.where(ok, t, lo), np.where(ok, hi, t)
+    return np.where(full, 1.0, np.sqrt(lo))
+
+
+def test_loading_scale_is_the_largest_gamma_that_keeps_the_prior():
+    rng = np.random.default_rng(5)
+    n = 400
+    A = rng.normal(size=(n, 2, 2))
+    I0 = A @ np.swapaxes(A, 1, 2) + 1e-2 * np.eye(2)
+    # C with C^-1 >= I0 (the floor holds), some far inside it, some on it
+    extra = rng.normal(size=(n, 2, 2))
+    extra = extra @ np.swapaxes(extra, 1, 2) * rng.choice([0.0, 0.1, 10.0], size=n)[:, None, None]
+    C = np.linalg.inv(I0 + extra)
+    B = rng.normal(size=(n, 2, 3)) * rng.choice([1e-3, 0.3, 3.0], size=n)[:, None, None] \
+        * np.sqrt(np.linalg.eigvalsh(C)[:, -1])[:, None, None]
+    B[:20, 1] = 0.0                                      # rank-one loadings too
+    g = _loading_scale(C, B, I0)
+    ref = _loading_scale_by_bisection(C, B, I0)
+    assert 0.2 < np.mean(g < 1.0) < 0.9                  # both cases are exercised
+    np.testing.assert_allclose(g, ref, atol=1e-7)
+    # the result keeps the prior: C + g^2 B B^T holds at least I0 (to rounding)
+    Cg = C + (g ** 2)[:, None, None] * (B @ np.swapaxes(B, 1, 2))
+    assert np.all(np.linalg.eigvalsh(np.linalg.inv(Cg) - I0) > -1e-6 * np.abs(I0).max())
 
 
 def test_a_landmark_driven_straight_at_keeps_its_initial_depth_uncertainty():
