@@ -13,9 +13,10 @@ linearised independently. ``build_landmark_block`` returns its Gauss-Newton piec
 derivative from CasADi's AD): H_ll (2x2), g_l (2), H_zl (3W x 2), and its contribution to the
 state subproblem's block-diagonal H_zz and gradient g_z, plus its cost.
 
-``LandmarkBlocks`` evaluates them for all the window's landmarks in compiled chunks of a fixed
-size called through ctypes (the GIL is released, so worker threads run in parallel). The
-per-chunk sums of the H_zz blocks, g_z and cost are added in chunk order, so the result is
+``LandmarkBlocks`` evaluates them for all the window's landmarks through ctypes (the GIL is
+released, so worker threads run in parallel): each whole block of ``BLOCK`` landmarks in one
+compiled call, the last, partial block in chunks of ``CHUNK``. The per-call sums of the H_zz
+blocks, g_z and cost are added in a fixed order (by block, then chunk), so the result is
 bit-identical whatever the number of workers. With ``reduced=True`` the same workers also
 eliminate their landmarks: M_j = H_ll,j^-1 and, summed per fixed block of ``BLOCK`` landmarks
 (then over blocks in order), the Schur terms sum_j H_zl,j M_j H_zl,j^T and
