@@ -13,8 +13,9 @@ per tick; ``/bcmhe/path`` and ``/bcmhe/landmarks`` after every input that produc
 (the node with ``visualization_period`` 0.0). With ``visualization_period`` T > 0 they are
 drawn at most every T s of *stamp* time (the live node counts wall time) and always for the
 last estimate: the path is republished whole, so on a 15-min run (8,800 ticks) drawing every
-tick writes ~1 GB and takes most of the run's time (MRCLAM: ``config/mrclam.yaml`` sets 1.0). At the end one ``/diagnostics`` status (``bcmhe_estimator: inputs and
-ticks``, hardware_id ``run_bag``) with the counters.
+tick writes ~1 GB and takes most of the run's time (MRCLAM: ``config/mrclam.yaml`` sets 1.0).
+At the end one ``/diagnostics`` status (``bcmhe_estimator: inputs and ticks``, hardware_id
+``run_bag``) with the counters.
 
 OUTPUT (default: INPUT with ``.estimates.mcap``) holds those four topics with the types and
 offered QoS of the live node (``ros.topics.ESTIMATOR_OUTPUTS``), a copy of

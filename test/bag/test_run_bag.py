@@ -84,22 +84,23 @@ def test_settings_for_scenario_round_trip_through_profiles():
 
 
 def test_visualization_period_throttles_path_and_markers_in_stamp_time(sim_bag, tmp_path):
-    """visualization_period 1.0: /bcmhe/path and /bcmhe/landmarks at most once per second of
-    stamp time and always for the last estimate, whose path holds every pose; the poses are
-    those of the unthrottled run."""
-    settings, node, _ = build_settings(None, None, ['visualization_period:=1.0'])
+    """visualization_period 0.7: /bcmhe/path and /bcmhe/landmarks at most once per 0.7 s of
+    stamp time, plus the last estimate at the end of the data, whose path holds every pose;
+    the poses are those of the unthrottled run."""
+    settings, node, _ = build_settings(None, None, ['visualization_period:=0.7'])
     _s, every, _u = build_settings()
     throttled = run_bag.run(str(sim_bag), str(tmp_path / 'thr.mcap'), settings, node)
     full = run_bag.run(str(sim_bag), str(tmp_path / 'full.mcap'), settings, every)
     assert full['written']['/bcmhe/path'] == N_TICKS
     paths = [m for _t, _ty, m, _l, _p in read_messages(tmp_path / 'thr.mcap', ['/bcmhe/path'])]
-    stamps = [stamp_ns(m) for m in paths]
-    assert throttled['written']['/bcmhe/path'] == throttled['written']['/bcmhe/landmarks'] \
-        == len(paths) == 4                           # ticks 0, 10, 20 and 30 (3 s of data)
-    assert all(b - a >= 10 ** 9 for a, b in zip(stamps, stamps[1:]))
     poses = [m for _t, _ty, m, _l, _p in read_messages(tmp_path / 'thr.mcap', ['/bcmhe/pose'])]
     ref = [m for _t, _ty, m, _l, _p in read_messages(tmp_path / 'full.mcap', ['/bcmhe/pose'])]
+    stamps = [stamp_ns(m) for m in paths]
+    t0 = stamp_ns(poses[0])
+    # ticks 0, 7, 14, 21, 28, then tick 30 (the last) at the end of the data
+    assert [round((t - t0) / 1e8) for t in stamps] == [0, 7, 14, 21, 28, 30]
+    assert throttled['written']['/bcmhe/path'] == throttled['written']['/bcmhe/landmarks'] == 6
     assert len(poses) == len(ref) == N_TICKS and stamps[-1] == stamp_ns(poses[-1])
     assert [p.pose.pose for p in poses] == [p.pose.pose for p in ref]
-    assert len(paths[-1].poses) == N_TICKS
+    assert [len(p.poses) for p in paths] == [1, 8, 15, 22, 29, 31]
     assert [p.pose for p in paths[-1].poses] == [p.pose.pose for p in ref]
