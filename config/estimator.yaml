@@ -30,6 +30,8 @@ bcmhe_estimator:
     reentry_inflation: 1.0             # >= 1, on the conditional of a landmark seen again after leaving the window
     bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
     conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)
+    arrival_frame: "anchor"            # 'anchor' (conditionals move with their anchor pose) | 'map' (linear, earlier rounds)
+    inflation_landmarks: 40.0          # above this many window landmarks beta grows by sqrt(L / 40); 0.0 = fixed beta
     # -- bcd (the paper's Algorithm 1) --------------------------------------------------------
     landmark_iterations: 3             # Gauss-Newton iterations of each (P_k,l,j) per tick; our choice
     state_iterations: 2                # Gauss-Newton iterations of (P_k,z) per tick; our choice

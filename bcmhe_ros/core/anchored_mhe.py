@@ -33,6 +33,7 @@ The estimator sees measurements only. This module never imports rclpy.
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -108,7 +109,9 @@ class AnchoredMhe:
         self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.N = s.horizon
-        self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions)
+        self.anchor_frame = s.arrival_frame == "anchor"
+        self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions,
+                                     self.anchor_frame)
         self._landmark_time = 0.0                # per tick: seconds in the per-landmark work
         self.SV = _sqrt_info(s.R_vis)
         self.Q_in_inv = np.linalg.inv(s.Q_in)
@@ -295,6 +298,7 @@ class AnchoredMhe:
         G = np.zeros((L, 2, 3))
         C = np.zeros((L, 2, 2))
         za = np.zeros((L, 3))
+        p0 = np.zeros((L, 3))                              # the prior's frame (= za but drift)
         B = np.zeros((L, 2, 3))
         attached = np.zeros(L, dtype=bool)
         start = win[0]
@@ -328,6 +332,7 @@ class AnchoredMhe:
                 keep = idx[~none]
                 l0[keep], G[keep], za[keep], a[keep] = prior["l"][~none], prior["G"][~none], \
                     0.0, slot_d
+                p0[keep] = prior["z"][~none]                # the old anchor's estimate
                 C[keep] = s.reentry_inflation * prior["C"][~none]
                 P_d = _sym(prior["P"][~none].mean(axis=0))
                 drift = dict(mean=np.zeros(3), P=P_d,
@@ -339,6 +344,8 @@ class AnchoredMhe:
                 Gb = self._birth_G[r]
                 l0[ii], G[ii], za[ii] = self.map.initial_means[r], Gb, start.z
                 C[ii] = self.map.initial_covariances[r] + Gb @ walk @ np.swapaxes(Gb, 1, 2)
+        reentered = a == slot_d if drift is not None else np.zeros(L, dtype=bool)
+        p0[~reentered] = za[~reentered]
         wd = w + factor + (drift is not None)
         Yw = np.concatenate([Yw, np.zeros((L, wd - w, 2))], axis=1)
         Aw = np.concatenate([Aw, np.zeros((L, wd - w))], axis=1)
@@ -351,7 +358,8 @@ class AnchoredMhe:
         Ci = np.swapaxes(SC, 1, 2) @ SC
         cross = [(0, slot_f, np.einsum("lai,lab,lbj->ij", G[attached], Ci[attached],
                                        B[attached]))] if factor else []
-        return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, cross=cross,
+        return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, p0=p0, cross=cross,
+                    attached=attached, Ci=Ci,
                     drift=drift, F=Fw, B=B, factors=[slot_f] if factor else [],
                     eta=slot_d if drift is not None else None)
 
@@ -436,7 +444,7 @@ class AnchoredMhe:
         t0 = time.perf_counter()
         if "packed" not in p:        # the tick's fixed inputs, laid out once for its iterations
             p["packed"] = self.blocks.pack(p["Y"], p["A"], p["E"], p["l0"], p["G"], p["SC"],
-                                           p["za"], self.SV, p["F"], p["B"])
+                                           p["za"], self.SV, p["F"], p["B"], p["p0"])
         Hll, gl, Hzl, Hzz, gz, lcost, M, SH, Sg = p["packed"].evaluate(L, Z, reduced=True)
         self._landmark_time += time.perf_counter() - t0
         if "motion" not in p:
@@ -444,7 +452,7 @@ class AnchoredMhe:
         H, g, mcost = self._motion(p["motion"], Z)
         w = Z.shape[0]
         _blocks(H)[:w] += Hzz
-        for i, j, Hij in p["cross"]:    # attached priors couple zeta_0 and f
+        for i, j, Hij in self._cross(p, Z, L):     # attached priors couple zeta_0 and f
             H[3 * i:3 * i + 3, 3 * j:3 * j + 3] += Hij
             H[3 * j:3 * j + 3, 3 * i:3 * i + 3] += Hij.T
         return dict(Hll=Hll, gl=gl, Hzl=Hzl, H=H, g=g + gz, cost=lcost + mcost, M=M,
@@ -492,6 +500,30 @@ class AnchoredMhe:
             if not accepted:
                 break
         return Z, L, lin
+
+    def _cross(self, p, Z, L):
+        """The Hessian block of zeta_0 and f from the attached landmarks' priors: sum_j
+        J_a,j^T C_j^-1 B_j with J_a,j = -d r_j / d zeta_0 (``prior_residual``): G_j in the
+        map frame; in the anchor frame it follows the landmarks and zeta_0 (a landmark moved
+        along its ray turns with the anchor about its new place)."""
+        if not p["cross"] or not self.anchor_frame:
+            return p["cross"]
+        att = p["attached"]
+        i, j, _ = p["cross"][0]
+        d = Z[0] - p["za"][att]
+        c, s_ = np.cos(d[:, 2]), np.sin(d[:, 2])
+        rel = L[att] - p["p0"][att, :2] - d[:, :2]                 # l - x_a
+        rel0 = p["l0"][att] - p["p0"][att, :2]
+        n = att.sum()
+        Ja = np.zeros((n, 2, 3))                                  # - d r / d zeta_a
+        Ja[:, 0, 0], Ja[:, 0, 1], Ja[:, 1, 0], Ja[:, 1, 1] = c, s_, -s_, c
+        Ja[:, 0, 2] = s_ * rel[:, 0] - c * rel[:, 1]
+        Ja[:, 1, 2] = c * rel[:, 0] + s_ * rel[:, 1]
+        Gr = np.zeros((n, 2, 3))
+        Gr[:, 0, 0] = Gr[:, 1, 1] = 1.0
+        Gr[:, 0, 2], Gr[:, 1, 2] = -rel0[:, 1], rel0[:, 0]
+        Ja += p["G"][att] - Gr
+        return [(i, j, np.einsum("lai,lab,lbj->ij", Ja, p["Ci"][att], p["B"][att]))]
 
     @staticmethod
     def _step(lin):
@@ -570,6 +602,8 @@ class AnchoredMhe:
         self._landmark_time += time.perf_counter() - t0
         self.map.update(rows, L, S_ll)
         beta = s.conditional_inflation
+        if s.inflation_landmarks > 0 and n_rows > s.inflation_landmarks:
+            beta *= math.sqrt(n_rows / s.inflation_landmarks)
         rec.att_rows, rec.att_l, rec.att_G = rows, L.copy(), G
         # the initialisation prior is counted once and never inflated away: without parallax
         # (a landmark driven straight at) beta would otherwise halve its depth information
@@ -581,7 +615,7 @@ class AnchoredMhe:
         rec.att_C, rec.att_B = C, Bs
         # a later re-entry uses l_j | zeta_k with f_k marginalised: C + B B^T
         Cr = _information_floor(_sym(C + Bs @ np.swapaxes(Bs, 1, 2)), I0)
-        self.attachments.record(rows, rec.k, L, G, Cr, rec.P)
+        self.attachments.record(rows, rec.k, L, G, Cr, rec.P, rec.z)
 
 
 def _information_floor(C, I0):

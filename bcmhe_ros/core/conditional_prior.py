@@ -57,7 +57,7 @@ class Attachments:
     Rows grow with the landmark map; memory is O(map), per-tick work O(window landmarks)."""
 
     FIELDS = (("tick", (), np.int64), ("l", (2,), float), ("G", (2, 3), float),
-              ("C", (2, 2), float), ("P", (3, 3), float))
+              ("C", (2, 2), float), ("P", (3, 3), float), ("z", (3,), float))
 
     def __init__(self):
         self.last = {name: np.zeros((0,) + shape, dtype) for name, shape, dtype in self.FIELDS}
@@ -80,14 +80,16 @@ class Attachments:
             slots["tick"][self.n:n] = -1
         self.n = n
 
-    def record(self, rows: np.ndarray, k: int, l, G, C, P):
-        """The conditionals of ``rows`` given the pose of tick k."""
+    def record(self, rows: np.ndarray, k: int, l, G, C, P, z=None):
+        """The conditionals of ``rows`` given the pose of tick k (estimate z, marginal P)."""
         gap = self.last["tick"][rows] < k - 1             # a new visit: keep the previous one
         for name in self.prev:
             self.prev[name][rows[gap]] = self.last[name][rows[gap]]
         self.last["tick"][rows] = k
         self.last["l"][rows], self.last["G"][rows], self.last["C"][rows] = l, G, C
         self.last["P"][rows] = P
+        if z is not None:
+            self.last["z"][rows] = z
 
     def snapshot(self, rows: np.ndarray) -> tuple:
         """What ``grow`` and ``record`` of ``rows`` can change (restored by :meth:`restore`)."""

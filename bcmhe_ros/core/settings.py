@@ -117,6 +117,16 @@ class EstimatorSettings:
         2.0, "anchored: factor >= 1 on each landmark's covariance conditional on the newest "
              "pose, for the correlations the star-shaped arrival cost drops (README).",
         low=1.0, strict=False)
+    arrival_frame: str = setting(
+        "anchor", "anchored: the frame of each landmark's arrival-cost conditional: 'anchor' "
+                  "(it moves rigidly with its anchor pose, so a rigid motion of both costs "
+                  "nothing whatever the linearisation point) | 'map' (linear in the map frame, "
+                  "as read off the window covariance).", choices=("anchor", "map"))
+    inflation_landmarks: float = setting(
+        40.0, "anchored: above this many landmarks in the window, conditional_inflation grows "
+              "with the square root of their number (the correlations the star drops are "
+              "shared by all of them); 0 = a fixed conditional_inflation.",
+        low=0.0, strict=False)
     # -- bcd (the paper's Algorithm 1) ------------------------------------------------------
     landmark_iterations: int = setting(
         3, "bcd: Gauss-Newton iterations of each landmark subproblem (P_k,l,j) per tick.",

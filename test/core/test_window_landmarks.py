@@ -31,18 +31,36 @@ def problem(L, w, seed=0):
     SC = np.swapaxes(SC, 1, 2)
     za = Z[E.argmax(1)] + rng.normal(0, 0.01, (L, 3))
     SV = np.linalg.cholesky(np.linalg.inv(np.eye(2) * 1e-3)).T
-    return Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B
+    p0 = za.copy()
+    p0[::3] = za[::3] + rng.normal(0, 0.3, (len(p0[::3]), 3))   # frames away from z_a too
+    return Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B, p0
 
 
-def residuals(l, Z, Y, A, e, l0, G, SC, za, SV, f, B):
-    r = [SC @ (l - l0 - G @ (Z[e] - za) - B @ Z[f])]
+def rot(theta):
+    return np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+
+
+def prior(l, zeta_a, l0, G, za, B, f, p0, anchor_frame):
+    """Written apart from core.window_landmarks.prior_residual: the anchor x_a = p0 + d, the
+    landmark seen from it, rotated back by the anchor's turn d_theta, against where it was."""
+    d = zeta_a - za
+    if not anchor_frame:
+        return l - l0 - G @ d - B @ f
+    x_a = p0[:2] + d[:2]
+    rel0 = l0 - p0[:2]
+    G_rigid = np.array([[1.0, 0.0, -rel0[1]], [0.0, 1.0, rel0[0]]])
+    return rot(d[2]).T @ (l - x_a) - rel0 - (G - G_rigid) @ d - B @ f
+
+
+def residuals(l, Z, Y, A, e, l0, G, SC, za, SV, f, B, p0, anchor_frame):
+    r = [SC @ prior(l, Z[e], l0, G, za, B, Z[f], p0, anchor_frame)]
     for t in range(Z.shape[0]):
         r.append(SV @ (Y[t] - h(Z[t], l)) if A[t] else np.zeros(2))
     return np.concatenate(r)
 
 
-def numeric_terms(args):
-    Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B = args
+def numeric_terms(args, anchor_frame=True):
+    Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B, p0 = args
     L, w = Lx.shape[0], Z.shape[0]
     out = []
     for j in range(L):
@@ -50,7 +68,7 @@ def numeric_terms(args):
 
         def r_of(l, Zf):
             return residuals(l, Zf.reshape(w, 3), Y[j], A[j], e, l0[j], G[j], SC[j], za[j], SV,
-                             f, B[j])
+                             f, B[j], p0[j], anchor_frame)
 
         r0 = r_of(Lx[j], Z.ravel())
         eps = 1e-7
@@ -62,11 +80,12 @@ def numeric_terms(args):
     return out
 
 
-def test_terms_equal_numerically_differentiated_residuals():
+@pytest.mark.parametrize("anchor_frame", [True, False])
+def test_terms_equal_numerically_differentiated_residuals(anchor_frame):
     args = problem(L=5, w=6)
-    blocks = LandmarkBlocks(W_max=6, workers=1)
+    blocks = LandmarkBlocks(W_max=6, workers=1, anchor_frame=anchor_frame)
     Hll, gl, Hzl, Hzz, gz, cost = blocks.evaluate(*args)
-    ref = numeric_terms(args)
+    ref = numeric_terms(args, anchor_frame)
     w = 6
     Hzz_ref = sum(r[3] for r in ref)
     for j, (hll, g, hzl, _, _, _) in enumerate(ref):
@@ -121,3 +140,40 @@ def test_bit_identical_for_any_worker_count():
     for other in mapped[1:]:                          # the same blocks, in block order
         assert [(a, b) for a, b, _ in other] == [(a, b) for a, b, _ in mapped[0]]
         assert all(np.array_equal(x[2], y[2]) for x, y in zip(other, mapped[0]))
+
+
+def test_anchor_frame_prior_ignores_a_rigid_motion_of_anchor_and_landmark():
+    """A rigid conditional (G = [I, J (l0 - x_a)], B = 0, as at a landmark's birth) turned and
+    shifted with its anchor costs nothing in the anchor frame, away from the linearisation
+    point too; the map-frame (linear) form charges the same motion. Both agree with each other
+    to first order: same value and same Jacobian in zeta_a at d = 0."""
+    from bcmhe_ros.core.window_landmarks import prior_residual
+    rng = np.random.default_rng(8)
+    za = np.array([1.0, -0.5, 0.4])
+    l0 = np.array([3.0, 1.0])
+    rel0 = l0 - za[:2]
+    G = np.array([[1.0, 0.0, -rel0[1]], [0.0, 1.0, rel0[0]]])
+    B, f = np.zeros((2, 3)), np.zeros(3)
+    # the current estimate: the landmark 0.6 m further along, the anchor moved
+    zeta = za + np.array([0.2, -0.1, 0.05])
+    l = l0 + 0.6 * rel0 / np.linalg.norm(rel0) + np.array([0.2, -0.1])
+    phi, shift = 0.3, np.array([0.7, -1.2])
+    zeta2 = np.r_[rot(phi) @ zeta[:2] + shift, zeta[2] + phi]
+    l2 = rot(phi) @ l + shift
+    r1 = prior_residual(l, zeta, l0, G, za, B, f, za, True)
+    r2 = prior_residual(l2, zeta2, l0, G, za, B, f, za, True)
+    np.testing.assert_allclose(r2, r1, atol=1e-12)
+    np.testing.assert_allclose(r1, prior(l, zeta, l0, G, za, B, f, za, True), atol=1e-12)
+    lin1 = prior_residual(l, zeta, l0, G, za, B, f, za, False)
+    lin2 = prior_residual(l2, zeta2, l0, G, za, B, f, za, False)
+    assert np.linalg.norm(lin2 - lin1) > 0.1        # charged in the map frame (0.22 m here)
+    G = G + rng.normal(0, 0.3, (2, 3))                             # any conditional
+    l = l0 + rng.normal(0, 0.5, 2)
+    for frame in (True, False):
+        assert np.allclose(prior_residual(l, za, l0, G, za, B, f, za, frame), l - l0)
+    eps = 1e-6
+    Ja = [np.stack([(prior_residual(l0, za + eps * e, l0, G, za, B, f, za, frame)
+                     - prior_residual(l0, za - eps * e, l0, G, za, B, f, za, frame)) / (2 * eps)
+                    for e in np.eye(3)], 1) for frame in (True, False)]
+    np.testing.assert_allclose(Ja[0], -G, atol=1e-8)
+    np.testing.assert_allclose(Ja[1], -G, atol=1e-8)

@@ -179,3 +179,29 @@ def test_dense_run_is_bit_identical_for_1_2_3_workers():
     for other in runs[1:]:
         for x, y in zip(runs[0], other):
             assert all(np.array_equal(u, v) for u, v in zip(x, y))
+
+
+def test_inflation_grows_with_the_window_landmarks_only_above_inflation_landmarks():
+    """dense (~118 landmarks in the window): with inflation_landmarks above that count the
+    run is bit-identical to a fixed conditional_inflation (0); with the default (40) the
+    conditionals are widened by sqrt(L / 40), so once they are handed on (every N ticks) the
+    pose covariance is larger than with the fixed beta (measured: 1.24x the trace over the second
+    half), and the run stays accurate (max error 1.1 cm)."""
+    cfg = load_scenario(resolve_scenario("dense"), overrides={"duration": 8.0})
+    sim = Simulator(cfg, seed=0)
+    ticks = sim.run()
+    truth = np.array([t.truth.pose for t in ticks])
+
+    def run(**changes):
+        return [(e.pose.copy(), np.array(e.pose_covariance)) for _, e in
+                feed_ticks(ticks, settings_for_scenario(cfg, **changes))]
+
+    fixed, above, default = run(inflation_landmarks=0.0), run(inflation_landmarks=1e6), run()
+    assert settings_for_scenario(cfg).inflation_landmarks == 40.0
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+               for a, b in zip(fixed, above))
+    late = slice(len(ticks) // 2, None)
+    tr = lambda r: np.mean([np.trace(P[:2, :2]) for _, P in r[late]])   # noqa: E731
+    assert tr(default) > 1.1 * tr(fixed), (tr(default), tr(fixed))
+    err = np.linalg.norm(np.array([p for p, _ in default])[:, :2] - truth[:, :2], axis=1)
+    assert err.max() < 0.05, err.max()
