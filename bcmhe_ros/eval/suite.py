@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -160,6 +161,7 @@ class Job:
     cov_every: int = DEFAULT_COV_EVERY
     series: bool = False      # also return the per-tick errors (``per_tick_series``)
     sample: bool = False      # ... and the trajectories and final map (a figure's sample run)
+    settings: tuple = ()      # ((name, value), ...) estimator settings changed (``--set``)
 
 
 def _dr_inertial(ticks, cfg, job):
@@ -209,7 +211,8 @@ def _bcmhe(ticks, cfg, job):
     name = job.method.split(":", 1)[1]
     poses, covs, times, track = [], {}, [], [] if job.series else None
     t0 = time.perf_counter()
-    for tick, e in feed_ticks(ticks, settings_for_scenario(cfg, name, workers=1)):
+    for tick, e in feed_ticks(ticks, settings_for_scenario(cfg, name, workers=1,
+                                                           **dict(job.settings))):
         poses.append(e.pose.copy())
         covs[tick.k] = np.array(e.pose_covariance, float)
         times.append(e.timing["total"])
@@ -556,8 +559,38 @@ def _parser(prog: str) -> _Parser:
                    help="worker processes (default: the number of CPUs; 1 = in this process)")
     p.add_argument("--cov-every", type=int, default=DEFAULT_COV_EVERY,
                    help="iSAM2 pose marginals (NEES) every n-th tick; 0 = none (default 5)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="change an estimator setting for every bcmhe run (repeatable), e.g. "
+                        "--set arrival_frame=map --set inflation_landmarks=0")
     p.add_argument("--out", default="runs/suite", help="output directory (default runs/suite)")
     return p
+
+
+def parse_settings(items) -> tuple:
+    """``--set NAME=VALUE`` items as ((name, value), ...), each value of its setting's type
+    (``EstimatorSettings``); ValueError names the bad item."""
+    defaults = EstimatorSettings()
+    known = {f.name for f in dataclasses.fields(EstimatorSettings)}
+    out = []
+    for item in items:
+        name, eq, text = item.partition("=")
+        name, text = name.strip(), text.strip()
+        if not eq or name not in known:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME a setting")
+        kind = type(getattr(defaults, name))
+        try:
+            if kind is bool:
+                if text.lower() not in ("true", "false"):
+                    raise ValueError
+                value = text.lower() == "true"
+            elif kind in (int, float, str):
+                value = kind(text)
+            else:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {name} takes a {kind.__name__}") from None
+        out.append((name, value))
+    return tuple(out)
 
 
 def _check_out(out: Path):
@@ -598,6 +631,13 @@ def main(argv=None, prog: str = "suite") -> int:
     bad = [p for p in profiles if p not in PROFILES]
     if bad:
         parser.error(f"unknown profile {bad[0]!r} (known: {', '.join(PROFILES)})")
+    try:
+        changes = parse_settings(args.set)
+        for prof in profiles:                       # valid for every profile it is used with
+            settings_for_scenario(load_scenario(paths[names[0]], dict(overrides)), prof,
+                                  **dict(changes))
+    except (ValueError, TypeError) as e:
+        parser.error(str(e))
     methods = []
     for m in dict.fromkeys(args.methods):
         methods += [f"bcmhe:{p}" for p in profiles] if m == "bcmhe" else [m]
@@ -607,7 +647,8 @@ def main(argv=None, prog: str = "suite") -> int:
     except OSError as e:
         parser.error(f"--out {str(out)!r} is not a writable directory: {e.strerror or e}")
 
-    jobs = [Job(name, str(paths[name]), overrides, seed, m, args.cov_every)
+    jobs = [Job(name, str(paths[name]), overrides, seed, m, args.cov_every,
+                settings=changes if m.startswith("bcmhe:") else ())
             for name in names for seed in range(args.seeds) for m in methods]
     size = {n: load_scenario(paths[n], dict(overrides)) for n in names}
     cost = {n: c.n_ticks * (1 + c.landmarks.count / 50) for n, c in size.items()}
@@ -632,6 +673,7 @@ def main(argv=None, prog: str = "suite") -> int:
     ours = f"bcmhe:{ours}" if "bcmhe" in args.methods else None
     config = {"scenarios": names, "seeds": args.seeds, "methods": methods,
               "profiles": profiles, "duration": args.duration, "cov_every": args.cov_every,
+              "settings": dict(changes),
               "command": " ".join(["python -m bcmhe_ros.eval.peers --suite"] + argv)}
     summary = summarize(records, names, methods, ours)
     md = format_markdown(summary, config)

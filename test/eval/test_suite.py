@@ -145,6 +145,10 @@ def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path, monkeypatch, 
     (["--seeds", "two"], "--seeds"),
     (["--duration", "-1"], "duration"),
     (["--jobs", "0"], "--jobs"),
+    (["--set", "nope=1"], "nope"),
+    (["--set", "inflation_landmarks=abc"], "inflation_landmarks"),
+    (["--set", "arrival_frame=sideways"], "arrival_frame"),
+    (["--set", "conditional_inflation=0.5"], "conditional_inflation"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, names, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
@@ -171,3 +175,27 @@ def test_peers_command_dispatches_to_the_suite():
                        cwd=Path(__file__).resolve().parents[2])
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.count("\n") == 1 and "--seeds must be > 0" in p.stderr, p.stderr
+
+
+def test_set_changes_the_settings_of_our_runs_only(tmp_path, capsys):
+    """--set: the bcmhe runs use the changed settings (equal to a direct run with them), the
+    other methods are untouched, and the summary records the change."""
+    from bcmhe_ros.eval.evaluation import settings_for_scenario
+    from bcmhe_ros.eval.feed import feed_ticks
+    argv = ["--scenarios", "corridor_straight", "--seeds", "1", "--duration", "4",
+            "--methods", "dr_inertial", "bcmhe", "--profiles", "anchored", "--jobs", "1"]
+    assert suite.main(argv + ["--out", str(tmp_path / "a")]) == 0
+    assert suite.main(argv + ["--set", "arrival_frame=map", "--set", "inflation_landmarks=0",
+                              "--out", str(tmp_path / "b")]) == 0
+    (dr_a, ours_a), _ = read(tmp_path / "a")
+    (dr_b, ours_b), summary = read(tmp_path / "b")
+    assert summary["config"]["settings"] == {"arrival_frame": "map", "inflation_landmarks": 0.0}
+    assert dr_a["pos_rmse_m"] == dr_b["pos_rmse_m"]
+    assert ours_a["pos_rmse_m"] != ours_b["pos_rmse_m"]
+    cfg = load_scenario(suite.resolve_scenario("corridor_straight"), {"duration": 4.0})
+    ticks = Simulator(cfg, seed=0).run()
+    truth = np.array([t.truth.pose for t in ticks])
+    poses = np.array([e.pose for _, e in feed_ticks(ticks, settings_for_scenario(
+        cfg, "anchored", workers=1, arrival_frame="map", inflation_landmarks=0.0))])
+    rmse = float(np.sqrt(np.mean(np.sum((poses[:, :2] - truth[:, :2]) ** 2, axis=1))))
+    assert ours_b["pos_rmse_m"] == pytest.approx(rmse, rel=1e-12)
