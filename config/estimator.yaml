@@ -31,6 +31,7 @@ bcmhe_estimator:
     bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
     conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)
     arrival_frame: "anchor"            # 'anchor' (conditionals move with their anchor pose) | 'map' (linear, earlier rounds)
+    prior_gate: 25.0                   # robust arrival cost: chi-square above which a conditional is down-weighted; 0.0 = off
     inflation_landmarks: 40.0          # above this many window landmarks beta grows by sqrt(L / 40); 0.0 = fixed beta
     # -- bcd (the paper's Algorithm 1) --------------------------------------------------------
     landmark_iterations: 3             # Gauss-Newton iterations of each (P_k,l,j) per tick; our choice

@@ -13,5 +13,6 @@ bcmhe_estimator:
     landmark_init_depth: 3.0           # [m] landmarks are seen from 0.9 to 8.6 m
     landmark_init_sigma_along: 2.0     # [m] wide along the first ray (depth unobserved)
     landmark_init_range_sigma: 0.05    # the camera's ranges place new landmarks (calibrate: robust std-dev 2.0-5.4 % over the 5 robots)
+    prior_gate: 25.0                   # robust arrival cost: shared params 0.30 / 0.16 / 0.06 / 0.52 / 0.29x DR against 0.29 / 0.16 / 0.13 / 0.63 / 0.74x without (README)
     arrival_frame: "map"               # the linear conditionals: the anchor frame (the default) was worse on robots 1, 2 and 5 (README)
     visualization_period: 1.0          # [s] bcmhe/path + landmarks at most once a second (run_bag: stamp time; the path is republished whole)

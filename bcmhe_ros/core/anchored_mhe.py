@@ -113,6 +113,7 @@ class AnchoredMhe:
         self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions,
                                      self.anchor_frame)
         self._landmark_time = 0.0                # per tick: seconds in the per-landmark work
+        self.priors_gated = 0                     # conditionals down-weighted (prior_gate)
         self.SV = _sqrt_info(s.R_vis)
         self.Q_in_inv = np.linalg.inv(s.Q_in)
         self.links = s.motion_links
@@ -468,6 +469,8 @@ class AnchoredMhe:
         if problem["drift"] is not None:
             Z[problem["eta"]] = problem["drift"]["mean"]
         L = self.map.means[problem["rows"]].copy()
+        if s.prior_gate > 0 and L.shape[0]:
+            self._robust_priors(problem, Z, L, s.prior_gate)
         lin = self._linearise(win, problem, Z, L)
         for _ in range(s.window_iterations):
             dz, dl = self._step(lin)
@@ -500,6 +503,33 @@ class AnchoredMhe:
             if not accepted:
                 break
         return Z, L, lin
+
+    def _robust_priors(self, p, Z, L, gate):
+        """The robust arrival cost (``prior_gate``): a landmark whose conditional disagrees
+        with the warm start (the last solution) by a chi-square c above ``gate`` has its
+        conditional's information scaled by gate / c, a Huber-like weight computed once per
+        tick, so the tick stays deterministic. The initialisation prior's information is
+        kept (``_information_floor``, A6). The statistic uses the conditional's linear form
+        in either frame."""
+        a, f = p["E"].argmax(1), p["F"].argmax(1)
+        r = L - p["l0"] - np.einsum("lij,lj->li", p["G"], Z[a] - p["za"]) \
+            - np.einsum("lij,lj->li", p["B"], Z[f])
+        chi2 = np.sum(np.einsum("lij,lj->li", p["SC"], r) ** 2, axis=1)
+        heavy = chi2 > gate
+        if not heavy.any():
+            return
+        w = gate / chi2[heavy]
+        Cw = _information_floor(_sym(np.linalg.inv(p["Ci"][heavy] * w[:, None, None])),
+                                self._birth_info[p["rows"][heavy]])
+        p["SC"] = p["SC"].copy()
+        p["SC"][heavy] = _sqrt_info(Cw)
+        p["Ci"] = np.swapaxes(p["SC"], 1, 2) @ p["SC"]
+        if p["cross"]:
+            att = p["attached"]
+            i, j, _ = p["cross"][0]
+            p["cross"] = [(i, j, np.einsum("lai,lab,lbj->ij", p["G"][att], p["Ci"][att],
+                                           p["B"][att]))]
+        self.priors_gated += int(heavy.sum())
 
     def _cross(self, p, Z, L):
         """The Hessian block of zeta_0 and f from the attached landmarks' priors: sum_j

@@ -122,6 +122,11 @@ class EstimatorSettings:
                   "(it moves rigidly with its anchor pose, so a rigid motion of both costs "
                   "nothing whatever the linearisation point) | 'map' (linear in the map frame, "
                   "as read off the window covariance).", choices=("anchor", "map"))
+    prior_gate: float = setting(
+        25.0, "anchored: robust arrival cost: a landmark whose conditional disagrees with the "
+             "tick's warm start by a chi-square above this has the conditional's information "
+             "scaled by prior_gate / chi-square (once per tick; the initialisation prior's "
+             "information is kept); 0 = off.", low=0.0, strict=False)
     inflation_landmarks: float = setting(
         40.0, "anchored: above this many landmarks in the window, conditional_inflation grows "
               "with the square root of their number (the correlations the star drops are "

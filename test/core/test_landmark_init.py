@@ -142,3 +142,26 @@ def test_a_landmark_driven_straight_at_keeps_its_initial_depth_uncertainty():
     assert 1.9 < sd_along <= 2.0 * 1.001, sd_along
     assert abs(e.landmarks[0][1]) < 1e-6                  # on the ray
     est.close()
+
+
+def test_robust_priors_down_weight_only_conditionals_far_from_the_warm_start():
+    """prior_gate: chi-square 4 stands; 100 with gate 25 keeps a quarter of its information;
+    where that would fall below the initialisation prior, the floor keeps the latter."""
+    est = AnchoredMhe(profile("anchored", motion_links="wheels", prior_gate=25.0))
+    C = np.diag([0.01, 0.04])
+    SC = np.swapaxes(np.linalg.cholesky(np.linalg.inv(C)), 0, 1)
+    L = np.array([[0.2, 0.0], [1.0, 0.0], [1.0, 0.0]])    # chi-square 4, 100, 100
+    n = L.shape[0]
+    p = dict(E=np.eye(1)[np.zeros(n, int)], F=np.eye(1)[np.zeros(n, int)], l0=np.zeros((n, 2)),
+             G=np.zeros((n, 2, 3)), za=np.zeros((n, 3)), B=np.zeros((n, 2, 3)),
+             SC=np.repeat(SC[None], n, 0), Ci=np.repeat(np.linalg.inv(C)[None], n, 0),
+             rows=np.arange(n), cross=[], attached=np.zeros(n, bool))
+    weak, strong = np.diag([1.0, 1.0]), np.diag([90.0, 1.0])   # row 2: floor at 90 along x
+    est._birth_info = np.stack([weak, weak, strong])
+    est._robust_priors(p, np.zeros((1, 3)), L, 25.0)
+    info = p["Ci"]
+    np.testing.assert_allclose(info[0], np.linalg.inv(C), rtol=1e-12)
+    np.testing.assert_allclose(info[1], 0.25 * np.linalg.inv(C), rtol=1e-9)
+    np.testing.assert_allclose(info[2], np.diag([90.0, 0.25 * 25.0]), rtol=1e-9)
+    assert est.priors_gated == 2
+    est.close()
