@@ -45,6 +45,7 @@ bcmhe_estimator:
                                        # false keeps the predicted Pi+_zz
     # -- measurement input ------------------------------------------------------------------
     bearing_max_angle: 3.141592653589793  # FOV gate [rad] off the body x axis, in (0, pi]; pi = no gate
+    bearing_offset: 0.0                # [rad] the camera's yaw in the body frame (bearings rotated by it, after the FOV gate)
     bearing_norm_min: 0.5              # bearing points shorter than this are dropped (points_bad_norm)
     bearing_norm_max: 1.5              # ... and longer than this (> bearing_norm_min); a bearing is ~unit
     time_jump: 10.0                    # [s] forward jump held as suspect: glitch dropped or restart (0.0 = off)

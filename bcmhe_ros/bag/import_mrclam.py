@@ -2,6 +2,7 @@
 
     python -m bcmhe_ros.bag.import_mrclam DIR --robot 3 -o runs/mrclam6_r3.mcap
             [--dt-odo 0.01] [--dt-vis 0.1] [--max-hold 0.25] [--max-range 0] [--duration 0]
+            [--command-delay 0.2]
 
 The UTIAS Multi-Robot Cooperative Localization and Mapping dataset (K. Y. K. Leung,
 Y. Halpern, T. D. Barfoot, H. H. T. Liu, IJRR 30(8), 2011; README "Real data") stores each
@@ -21,15 +22,16 @@ header stamp, like a recording of ``sim_node``):
 * Clock grid. t_0 = the first multiple of dt_vis at or after the later of the first odometry
   and the first ground-truth sample; ticks t_k = t_0 + k dt_vis up to the last time both cover.
 * ``/wheel_speeds``: the command in force (zero-order hold: the newest odometry row at or
-  before the grid stamp) at every t_k,i = t_k + i dt_odo, turned into wheel speeds with the
-  iRobot Create's geometry (:data:`CREATE`): omega_r = (v + omega D/2) / R_r, omega_l =
+  before the grid stamp less ``command_delay``, :data:`COMMAND_DELAY` = 0.2 s by default: the
+  robots act on a command about 0.2 s after it is logged) at every t_k,i = t_k + i dt_odo,
+  turned into wheel speeds with the iRobot Create's geometry (:data:`CREATE`): omega_r = (v + omega D/2) / R_r, omega_l =
   (v - omega D/2) / R_l, the inverse of ``eq:diff_drive``, so f_dis integrates the commanded
   (v, omega) for any D, R (they only set the units of Q_odo). A grid stamp whose command is
   older than ``max_hold`` is a gap: no sample is written, and the estimator's input holds the
   previous sample (the same zero-order hold) and counts it (``odometry_gaps``).
 * ``/bearings``: one PointCloud2 per tick, empty when no camera frame fell into it. A frame at
   time t_f belongs to the nearest tick t_k (|t_f - t_k| <= dt_vis / 2); its bearings are
-  motion-compensated to t_k with the command in force and the measured range (the landmark at
+  motion-compensated to t_k with the command in force (the same delay) and the measured range (the landmark at
   r (cos phi, sin phi) in the body frame at t_f is moved by the robot's motion over t_f - t_k),
   then turned into the body-frame unit vector (cos phi_k, sin phi_k); the cloud's ``range``
   field carries the range at t_k of the same compensated point (the estimator uses it only
@@ -76,6 +78,12 @@ from .run_bag import RECORDING_METADATA
 CREATE = RobotParams(D=0.258, R_r=0.036, R_l=0.036)
 """The iRobot Create of the MRCLAM robots: wheel base 258 mm (Create Open Interface manual),
 wheels of 72 mm diameter."""
+COMMAND_DELAY = 0.2
+"""[s] A velocity command of the odometry file acts this long after its stamp. Measured on
+Dataset 6 against the Vicon truth (``eval.mrclam calibrate``: the true heading change over 1-s
+windows against the commanded one fits best with the commands moved 0.18-0.28 s later on the
+five robots; the residual falls from 0.031-0.052 to 0.022-0.026 rad, and robot 3's calibrated
+Q_odo from [3.7, 3.6] to [1.6, 1.3]). The bearings and the Vicon poses agree at zero lag."""
 DATASET = ('UTIAS MRCLAM dataset (Leung, Halpern, Barfoot, Liu, IJRR 30(8), 2011), '
            'http://asrl.utias.utoronto.ca/datasets/mrclam/')
 
@@ -106,6 +114,7 @@ class ImportReport:
     truth_poses: int = 0
     truth_gaps: int = 0
     landmarks: int = 0
+    command_delay: float = 0.0
 
 
 def _time_ns(t: np.ndarray) -> np.ndarray:
@@ -250,9 +259,12 @@ def truth_at(run: MrclamRun, t_ns: int, max_gap_ns: int) -> Optional[np.ndarray]
 
 def import_mrclam(directory: str, robot: int, output: str, dt_odo: float = 0.01,
                   dt_vis: float = 0.1, max_hold: float = 0.25, max_range: float = 0.0,
-                  max_truth_gap: float = 0.1, duration: float = 0.0) -> ImportReport:
+                  max_truth_gap: float = 0.1, duration: float = 0.0,
+                  command_delay: float = None) -> ImportReport:
     """Write robot ``robot`` of the MRCLAM run in ``directory`` to ``output`` (module doc);
-    ``duration`` > 0 keeps only the first ``duration`` seconds."""
+    ``duration`` > 0 keeps only the first ``duration`` seconds; a command logged at t acts
+    from t + ``command_delay`` (None: :data:`COMMAND_DELAY`)."""
+    command_delay = COMMAND_DELAY if command_delay is None else float(command_delay)
     run = load_run(directory, robot)
     dt_odo_ns = int(round(dt_odo * 1e9))
     m = int(round(dt_vis / dt_odo))
@@ -269,17 +281,19 @@ def import_mrclam(directory: str, robot: int, output: str, dt_odo: float = 0.01,
         raise MrclamFormatError(f'{directory}: robot {robot}: odometry and ground truth overlap '
                                 f'for less than one visual period')
     report = ImportReport(robot=robot, ticks=int(K) + 1, t0_ns=int(t0),
-                          odometry_rows=len(run.odometry_t), landmarks=len(run.landmarks))
+                          odometry_rows=len(run.odometry_t), landmarks=len(run.landmarks),
+                          command_delay=float(command_delay))
     hold_ns, gap_ns = int(round(max_hold * 1e9)), int(round(max_truth_gap * 1e9))
+    delay_ns = int(round(command_delay * 1e9))
 
     # odometry on the grid: zero-order hold of the command in force
     grid = t0 + np.arange(K * m, dtype=np.int64) * dt_odo_ns
-    idx = np.searchsorted(run.odometry_t, grid, side='right') - 1
-    fresh = (idx >= 0) & (grid - run.odometry_t[np.maximum(idx, 0)] <= hold_ns)
+    idx = np.searchsorted(run.odometry_t, grid - delay_ns, side='right') - 1
+    fresh = (idx >= 0) & (grid - delay_ns - run.odometry_t[np.maximum(idx, 0)] <= hold_ns)
     W = wheel_speeds_of(run.odometry[np.maximum(idx, 0), 0], run.odometry[np.maximum(idx, 0), 1])
 
     def command(t_ns: int) -> np.ndarray:
-        i = int(np.searchsorted(run.odometry_t, t_ns, side='right')) - 1
+        i = int(np.searchsorted(run.odometry_t, t_ns - delay_ns, side='right')) - 1
         return run.odometry[max(i, 0)]
 
     # camera frames -> ticks
@@ -396,11 +410,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help='drop sightings further than this [m] (0 = keep all)')
     parser.add_argument('--duration', type=float, default=0.0,
                         help='keep only the first seconds (0 = all)')
+    parser.add_argument('--command-delay', type=float, default=COMMAND_DELAY, metavar='S',
+                        help='a velocity command logged at t acts from t + S [s] (default '
+                        f'{COMMAND_DELAY}: measured on Dataset 6 against the ground truth, '
+                        'eval.mrclam calibrate; 0 = as logged)')
     args = parser.parse_args(argv)
     try:
         report = import_mrclam(args.directory, args.robot, args.output, args.dt_odo,
                                args.dt_vis, args.max_hold, args.max_range,
-                               duration=args.duration)
+                               duration=args.duration, command_delay=args.command_delay)
     except (ValueError, OSError) as e:
         print(f'import_mrclam: {e}', file=sys.stderr)
         return 1

@@ -163,6 +163,12 @@ class EstimatorSettings:
         float(np.pi), "Field-of-view gate [rad]: bearing points more than this angle off the "
                       "body x axis are dropped and counted (points_outside_fov); pi = no gate "
                       "(MRCLAM's camera: ~0.55).", low=0.0, high=float(np.pi))
+    bearing_offset: float = setting(
+        0.0, "[rad] The camera's yaw in the body frame: each bearing point is rotated by it "
+             "before use, after the field-of-view gate (which is about the camera's axis). "
+             "A calibration (eval.mrclam calibrate prints the median bearing error against "
+             "ground truth; MRCLAM robot 4: 0.014).", low=-float(np.pi), high=float(np.pi),
+        strict=False)
     bearing_norm_min: float = setting(
         0.5, "Bearing points shorter than this are dropped and counted (points_bad_norm): a "
              "bearing is a unit vector plus noise (eq:bearing), so a norm far from 1 is a "

@@ -43,6 +43,7 @@ Imperfect input (each case counted under its key in ``counters`` and reported on
   f_dis(z_hat_{k-1}, omega_{k-1,0..m-1}) - z_hat_{k-1} (``inertial_missing``).
 * bearing points more than ``bearing_max_angle`` from the body x axis (outside the camera's
   field of view) are dropped (``points_outside_fov``, in ``points_dropped``); the frame is kept.
+  The points kept are then rotated by ``bearing_offset`` (the camera's yaw in the body frame).
 * bearing points whose norm is outside [``bearing_norm_min``, ``bearing_norm_max``] (a bearing
   is a unit vector plus noise; 1e155 or a byte-swapped value is garbage) are dropped
   (``points_bad_norm``); beyond ``max_frame_points`` kept points per frame, the last ones are
@@ -74,6 +75,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .angles import rotate_bearings
 from .estimate import TickEstimate
 from .estimator import BcdMhe
 from .guard import EstimatorFault
@@ -459,6 +461,7 @@ class TickAssembler:
                              f'max_frame_points = {cap} used; dropped the last {n}')
                 self.counters['points_dropped'] += n
                 keep &= ~over
+        Y = rotate_bearings(Y, self.settings.bearing_offset)
         if np.all(keep):
             return ids, Y.copy(), None if R is None else R.copy()
         return ids[keep], Y[keep], None if R is None else R[keep]

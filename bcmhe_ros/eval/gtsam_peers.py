@@ -45,6 +45,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from scipy.stats import chi2 as _chi2
 
+from ..core.angles import rotate_bearings
 from ..core.models import Models
 
 PRIOR_SIGMA = 1e-3
@@ -583,7 +584,8 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
     link), every bearing with R_vis, and each landmark entering at its first sighting with
     exactly the estimator's initialisation prior (``core.landmark_init.initialise_landmarks``:
     the measured range when ``landmark_init_range_sigma`` > 0), so no parallax gate is needed
-    and both see the same information. The bearing gates of the estimator (field of view) are applied alike.
+    and both see the same information. The bearing gates of the estimator (field of view, then
+    ``bearing_offset``) are applied alike.
     Returns poses (K+1, 3) causal, tick_s (K+1,), landmarks {id: (2,)} after the last update,
     failed (None or the reason, with the tick) — on a failure the poses stop there."""
     from ..core.landmark_init import initialise_landmarks
@@ -612,6 +614,7 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
         ids, Y = frames.get(t, (np.zeros(0, np.int64), np.zeros((0, 2))))
         R = None if ranges is None else ranges.get(t)
         keep = np.abs(np.arctan2(Y[:, 1], Y[:, 0])) <= fov if len(ids) else np.zeros(0, bool)
+        Y = rotate_bearings(Y, float(settings.bearing_offset))
         seen_keys, seen_y = [], []
         for i in np.flatnonzero(keep):
             j, y = int(ids[i]), Y[i]

@@ -18,12 +18,19 @@ from an imported bag it estimates
 * landmark_init_range_sigma (when the bearings carry ranges): the robust std-dev (1.4826 x
   the median absolute deviation) of range / true range - 1,
 
-and prints them as a params-file snippet for ``run_bag --params-file``.
+and prints them as a params-file snippet for ``run_bag --params-file``. As comments it adds the
+median bearing error (a camera yawed in the body frame; ``bearing_offset`` undoes it) and the
+fit of :func:`fit_command_delay` (the true heading change over 1-s windows against the
+commanded one, with the wheel samples moved -0.1 ... +0.4 s): a delay of
+:data:`DELAY_NOTICE` or more means the bag should be re-imported with that much more
+``--command-delay``.
 
 ``run`` imports each robot (``import_mrclam``), runs ``run_bag`` and scores the estimates against
 the ground truth of the bag: position RMSE, heading RMSE, final landmark error (mean over the
 mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-tick latency
-p50 / p99; beside wheel dead reckoning (the bag's wheel speeds through f_dis from the known
+p50 / p99, and, as a diagnostic, the position RMSE after the best rigid alignment of the whole
+track (:func:`aligned_rmse`: the error once the map's frame is taken out); beside wheel dead
+reckoning (the bag's wheel speeds through f_dis from the known
 initial pose, gaps held as the estimator holds them). It draws one figure per robot
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
 estimated landmarks), keeps each robot's row in ``<out>/mrclam_r<r>.json`` as it finishes,
@@ -56,6 +63,8 @@ from ..ros import topics
 from ..ros.parameters import build_settings, ros_literal
 
 OUTLIER_SIGMAS = 6.0
+DELAY_NOTICE = 0.05
+"""[s] ``calibrate`` suggests re-importing when the fitted command delay is at least this."""
 
 
 def read_bag(path: str, settings: EstimatorSettings) -> dict:
@@ -141,7 +150,41 @@ def calibrate(path: str, settings: EstimatorSettings) -> dict:
             'landmark_init_range_sigma': range_sigma, 'ranges': int(rel.size),
             'range_bias': float(np.median(rel)) if rel.size else 0.0,
             'bearings': int(angle.size), 'outliers': int(np.count_nonzero(~inlier)),
+            'bearing_median': float(np.median(angle[inlier])),
             'worst_outlier_rad': float(np.max(np.abs(angle))), 'periods': len(r)}
+
+
+def fit_command_delay(data: dict, settings: EstimatorSettings, window: int = 10,
+                      shifts: Sequence[int] = range(-10, 41)) -> dict:
+    """The delay between the wheel samples and the motion they cause, against the GROUND
+    TRUTH: over windows of ``window`` ticks, the true heading change against the commanded
+    one (``eq:diff_drive``'s omega summed over the window's samples, each sample moved
+    ``shift`` dt_odo later; least-squares gain per shift); the shift with the smallest
+    residual. A positive ``command_delay`` [s] is still to be added at import
+    (``import_mrclam --command-delay``: velocity commands act after they are logged)."""
+    stamps, truth, m = data['stamps'], data['truth'], settings.m
+    rob = settings.robot
+    W = data['W'].reshape(-1, 2)
+    omega = (rob.R_r * W[:, 0] - rob.R_l * W[:, 1]) / rob.D * settings.dt_odo
+    starts = [k for k in range(0, len(stamps) - window, window)
+              if stamps[k] in truth and stamps[k + window] in truth]
+    if len(starts) < 10:
+        return {'command_delay': 0.0, 'windows': len(starts)}
+    d_true = wrap_angle(np.array([truth[stamps[k + window]][2] - truth[stamps[k]][2]
+                                  for k in starts]))
+    rows = []
+    for s in shifts:
+        src = np.arange(window * m)[None, :] + np.array(starts)[:, None] * m - s
+        ok = np.all((src >= 0) & (src < omega.size), axis=1)
+        d_cmd = omega[np.clip(src, 0, omega.size - 1)].sum(axis=1)
+        x, y = d_cmd[ok], d_true[ok]
+        gain = float(x @ y / (x @ x)) if x @ x > 0 else 1.0
+        rows.append((float(np.sqrt(np.mean((y - gain * x) ** 2))), s, gain, int(ok.sum())))
+    best = min(rows)
+    zero = next(r for r in rows if r[1] == 0)
+    return {'command_delay': best[1] * settings.dt_odo, 'turn_gain': best[2],
+            'turn_residual': best[0], 'turn_residual_at_zero': zero[0],
+            'turn_gain_at_zero': zero[2], 'windows': best[3]}
 
 
 def params_snippet(values: dict) -> str:
@@ -155,6 +198,17 @@ def params_snippet(values: dict) -> str:
                      f'    # robust std-dev of range / true range - 1 over {values["ranges"]} '
                      f'ranges (median {values["range_bias"]:+.3f})')
     return '\n'.join(lines)
+
+
+def aligned_rmse(A: np.ndarray, T: np.ndarray) -> float:
+    """Position RMSE of the track A (n, >=2) against T after the rigid 2-D motion (rotation and
+    translation, no scale; closed-form least squares) that best maps A onto T: the error left
+    once the gauge (the map's frame, unobservable to SLAM beyond the initial pose) is taken
+    out. An offline diagnostic: the estimator is scored causally by ``position_rmse_m``."""
+    a, t = A[:, :2] - A[:, :2].mean(0), T[:, :2] - T[:, :2].mean(0)
+    U, _s, Vt = np.linalg.svd(a.T @ t)
+    R = (U @ np.diag([1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt).T
+    return float(np.sqrt(np.mean(np.sum((a @ R.T - t) ** 2, axis=1))))
 
 
 def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> tuple:
@@ -187,7 +241,9 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> t
             'landmarks_scored': summary['landmarks_scored'],
             'anees': float(np.mean(nees)), 'spd': spd,
             'dr_position_rmse_m': float(np.sqrt(np.mean(np.sum(D[:, :2] ** 2, axis=1)))),
-            'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2)))}, tracks
+            'dr_heading_rmse_rad': float(np.sqrt(np.mean(D[:, 2] ** 2))),
+            'position_rmse_aligned_m': aligned_rmse(E, T),
+            'dr_position_rmse_aligned_m': aligned_rmse(D + T, T)}, tracks
 
 
 def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
@@ -228,9 +284,9 @@ def calibrated_overrides(bag: str, params_file: Optional[str]) -> list:
 
 def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
               overrides: Sequence[str], duration: float = 0.0, isam2: bool = False,
-              calibrate_each: bool = False) -> dict:
+              calibrate_each: bool = False, command_delay: Optional[float] = None) -> dict:
     bag = os.path.join(out_dir, f'mrclam_r{robot}.mcap')
-    report = import_mrclam(directory, robot, bag, duration=duration)
+    report = import_mrclam(directory, robot, bag, duration=duration, command_delay=command_delay)
     print(format_report(report), file=sys.stderr)
     recorded = run_bag.recorded_settings(bag)
     calibrated = calibrated_overrides(bag, params_file) if calibrate_each else []
@@ -295,15 +351,18 @@ def plot_robot(path: str, robot: int, row: dict, truth, estimate, dead_reckoning
 
 
 def format_table(rows: list) -> str:
+    nan = float('nan')
     lines = ['| robot | ticks | pos RMSE [m] | heading RMSE [rad] | final landmark [m] | ANEES | '
              'SPD | p50 / p99 [ms] | wheel DR pos RMSE [m] | wheel DR heading RMSE [rad] | '
-             'ours / DR |', '|' + '---|' * 11]
+             'aligned pos RMSE [m], ours / DR | ours / DR |', '|' + '---|' * 12]
     for r in rows:
         lines.append(f'| {r["robot"]} | {r["ticks"]} | {r["position_rmse_m"]:.3f} | '
                      f'{r["heading_rmse_rad"]:.3f} | {r["final_landmark_error_m"]:.3f} | '
                      f'{r["anees"]:.3g} | {"yes" if r["spd"] else "no"} | '
                      f'{r["latency_p50_ms"]:.2f} / {r["latency_p99_ms"]:.2f} | '
                      f'{r["dr_position_rmse_m"]:.3f} | {r["dr_heading_rmse_rad"]:.3f} | '
+                     f'{r.get("position_rmse_aligned_m", nan):.3f} / '
+                     f'{r.get("dr_position_rmse_aligned_m", nan):.3f} | '
                      f'{r["position_rmse_m"] / r["dr_position_rmse_m"]:.2f} |')
     if any('isam2_position_rmse_m' in r for r in rows):
         lines += ['', '| robot | iSAM2 pos RMSE [m] | iSAM2 heading RMSE [rad] | iSAM2 final '
@@ -340,6 +399,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     run.add_argument('--calibrate-each', action='store_true',
                      help='calibrate r_vis, q_odo and the range noise on each robot against '
                           'ITS GROUND TRUTH first (calibration only), then run with them')
+    run.add_argument('--command-delay', type=float, default=None, metavar='S',
+                     help='import_mrclam --command-delay: a command logged at t acts from t + S '
+                          '(default: the importer\'s)')
     args = parser.parse_args(argv)
     if args.command == 'calibrate':
         recorded = run_bag.recorded_settings(args.bag)
@@ -350,10 +412,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f'worst {values["worst_outlier_rad"]:.3f} rad), {values["periods"]} odometry '
               f'periods')
         print(params_snippet(values))
+        print(f'# median bearing error {values["bearing_median"]:+.4f} rad: a camera yawed in '
+              f'the body frame (bearing_offset: {-values["bearing_median"]:.4f} would undo it)')
+        fit = fit_command_delay(read_bag(args.bag, settings), settings)
+        if 'turn_gain' in fit:
+            print(f'# odometry against the truth, {fit["windows"]} windows of 1 s: heading '
+                  f'change = {fit["turn_gain"]:.3f} x commanded, residual '
+                  f'{fit["turn_residual"]:.4f} rad with the samples moved '
+                  f'{fit["command_delay"]:+.2f} s later ({fit["turn_residual_at_zero"]:.4f} '
+                  f'rad, gain {fit["turn_gain_at_zero"]:.3f} as recorded)')
+            if abs(fit['command_delay']) >= DELAY_NOTICE:
+                print(f'# the commands act {fit["command_delay"]:+.2f} s after the bag says: '
+                      f're-import with that much more --command-delay')
         return 0
     os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
-                      args.duration, args.isam2, args.calibrate_each) for r in args.robots]
+                      args.duration, args.isam2, args.calibrate_each, args.command_delay) for r in args.robots]
     table = format_table(rows)
     with open(os.path.join(args.out, 'mrclam_table.md'), 'w') as f:
         f.write(table + '\n')

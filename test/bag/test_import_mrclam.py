@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bcmhe_ros.bag import run_bag
-from bcmhe_ros.bag.import_mrclam import (CREATE, MrclamFormatError, compensated_bearing,
+from bcmhe_ros.bag.import_mrclam import (COMMAND_DELAY, CREATE, MrclamFormatError, compensated_bearing,
                                          import_mrclam, main, wheel_speeds_of)
 from bcmhe_ros.bag.mcap_io import read_messages, read_metadata, topics_and_types
 from bcmhe_ros.core.robot import diff_drive_numpy
@@ -62,7 +62,7 @@ def messages(path, topic):
 
 def test_import_writes_the_topics_counts_and_values(tmp_path):
     out = tmp_path / 'r1.mcap'
-    rep = import_mrclam(str(write_run(tmp_path / 'run')), 1, str(out))
+    rep = import_mrclam(str(write_run(tmp_path / 'run')), 1, str(out), command_delay=0.0)
     assert topics_and_types(out) == {
         '/wheel_speeds': 'sensor_msgs/msg/JointState',
         '/bearings': 'sensor_msgs/msg/PointCloud2',
@@ -112,6 +112,24 @@ def test_import_writes_the_topics_counts_and_values(tmp_path):
     recorded = run_bag.recorded_settings(str(out))
     np.testing.assert_allclose(recorded['initial_pose'], true_pose(T0), atol=1e-8)
     assert recorded['wheel_separation'] == 0.258 and recorded['dt_vis'] == 0.1
+
+
+def test_command_delay_moves_the_commands_later(tmp_path):
+    """A command logged at t acts from t + command_delay (default COMMAND_DELAY = 0.2 s): the
+    wheel samples are those of no delay moved by 0.2 s on the grid, the gap too, and the
+    first 0.2 s (no command acts yet) are gaps."""
+    run = write_run(tmp_path / 'run')
+    rep0 = import_mrclam(str(run), 1, str(tmp_path / 'r0.mcap'), command_delay=0.0)
+    rep = import_mrclam(str(run), 1, str(tmp_path / 'r1.mcap'))
+    assert COMMAND_DELAY == 0.2 and rep.command_delay == 0.2 and rep0.command_delay == 0.0
+    stamps = lambda p: [conv.wheel_speeds_from_msg(m).stamp_ns for m in messages(p, '/wheel_speeds')]
+    s0, s1 = stamps(tmp_path / 'r0.mcap'), stamps(tmp_path / 'r1.mcap')
+    end = rep.t0_ns + 300 * 10 ** 7
+    assert s1 == [s + 2 * 10 ** 8 for s in s0 if s + 2 * 10 ** 8 < end]
+    assert s1[0] == rep.t0_ns + 2 * 10 ** 8 and rep.odometry_gaps == 20 + 24
+    assert not any(int((T0 + 2.46) * 1e9) <= s < int((T0 + 2.7) * 1e9) for s in s1)
+    assert json.loads(read_metadata(tmp_path / 'r1.mcap')[run_bag.RECORDING_METADATA]
+                      ['counts'])['command_delay'] == 0.2
 
 
 def test_two_frames_in_one_tick_keep_the_sighting_nearer_to_it(tmp_path):
@@ -176,7 +194,8 @@ def test_bad_line_is_named_by_file_and_line(tmp_path, line, message):
 
 def test_run_bag_runs_the_imported_bag_with_its_recorded_settings(tmp_path, capsys):
     out = tmp_path / 'r1.mcap'
-    assert main([str(write_run(tmp_path / 'run')), '--robot', '1', '-o', str(out)]) == 0
+    assert main([str(write_run(tmp_path / 'run')), '--robot', '1', '-o', str(out),
+                 '--command-delay', '0']) == 0          # the synthetic robot acts at once
     est = tmp_path / 'r1.est.mcap'
     assert run_bag.main([str(out), '-o', str(est), '-p', 'landmark_init_depth:=2.5']) == 0
     captured = capsys.readouterr()

@@ -46,8 +46,9 @@ ROBOT = 3
 T0_NS = 1248444187900000000     # first multiple of 0.1 s at or after the first odometry row
 TICKS = 1500                    # 150 s at dt_vis 0.1 s
 ODOMETRY_ROWS = 10732
-WHEEL_SAMPLES = 14767           # of 1499 x 10 grid slots ...
-ODOMETRY_GAPS = 223             # ... the rest: the command in force is older than 0.25 s
+WHEEL_SAMPLES = 14748           # of 1499 x 10 grid slots ...
+ODOMETRY_GAPS = 242             # ... the rest: the command in force is older than 0.25 s (or,
+                                # in the first 0.2 s, none acts yet: the command delay)
 CAMERA_FRAMES = 471
 LANDMARK_TICKS = 317            # ticks whose bearing cloud holds at least one landmark
 LANDMARK_SIGHTINGS = 777        # all written as bearings
@@ -55,6 +56,7 @@ ROBOT_SIGHTINGS = 286           # the other robots' barcodes: dropped
 LANDMARKS = 15
 
 DT_VIS_US, DT_ODO_US, MAX_HOLD_US, MAX_TRUTH_GAP_US = 100_000, 10_000, 250_000, 100_000
+COMMAND_DELAY_US = 200_000      # the importer's default: a command acts 0.2 s after its stamp
 
 
 # --- the text, read independently of the importer -------------------------------------------
@@ -84,7 +86,7 @@ def text():
 
     fresh, j = 0, -1                      # zero-order hold of the commands on the 10 ms grid
     for i in range(K * DT_VIS_US // DT_ODO_US):
-        g = t0 + i * DT_ODO_US
+        g = t0 + i * DT_ODO_US - COMMAND_DELAY_US       # the command acting at the slot
         while j + 1 < len(odo_t) and odo_t[j + 1] <= g:
             j += 1
         fresh += j >= 0 and g - odo_t[j] <= MAX_HOLD_US
@@ -268,6 +270,22 @@ def test_calibrate_recovers_the_noise_of_the_excerpt(imported, capsys):
     assert '777 ranges' in printed and 'GROUND TRUTH' in printed
 
 
+def test_calibrate_finds_the_command_delay(imported, tmp_path, capsys):
+    """``calibrate`` fits the delay of the commands against the truth's heading changes: on
+    the bag imported as logged (``--command-delay 0``) about 0.2 s, and on the default import
+    (0.2 s already applied) about none, with a smaller residual than as logged."""
+    bag, _rep = imported
+    logged = tmp_path / 'as_logged.mcap'
+    import_mrclam(str(FIXTURE), ROBOT, str(logged), command_delay=0.0)
+    fits = [mrclam.fit_command_delay(mrclam.read_bag(str(b), run_bag_settings(b)[0]),
+                                     run_bag_settings(b)[0]) for b in (logged, bag)]
+    assert 0.12 <= fits[0]['command_delay'] <= 0.3         # measured 0.17 s (full run: 0.18)
+    assert abs(fits[1]['command_delay']) <= 0.05            # measured -0.03 s
+    assert fits[1]['turn_residual'] < 0.8 * fits[0]['turn_residual_at_zero']  # 0.017, 0.023 rad
+    assert mrclam.main(['calibrate', str(logged)]) == 0
+    assert 're-import with that much more --command-delay' in capsys.readouterr().out
+
+
 def test_run_with_calibrate_each_uses_the_robots_own_calibration(tmp_path, capsys):
     """``mrclam run --calibrate-each`` (30 s of the excerpt): the values ``calibrate`` finds
     on the robot's own bag are the ones the estimator ran with (its recorded settings)."""
@@ -395,11 +413,11 @@ def test_run_bag_beats_dead_reckoning_with_spd_covariances(imported, estimates, 
           f'{summary["final_landmark_error_m"]:.2f} m over {summary["landmarks_scored"]} '
           f'landmarks; ANEES {nees.mean():.1f} (3 = consistent)')
 
-    assert ours < 0.5 * dr                          # measured 0.249 m against 0.653 m
-    assert err[-1] < dr_err[-1]                     # 0.779 m against 1.110 m
-    assert err.max() < dr_err.max()                 # 0.913 m against 1.110 m
-    assert ours_h < 0.5 * dr_h                      # 0.061 rad against 0.170 rad
-    assert summary['final_landmark_error_m'] < 1.0  # 0.61 m (1.62 m without the ranges)
+    assert ours < 0.5 * dr                          # measured 0.202 m against 0.664 m
+    assert err[-1] < dr_err[-1]                     # 0.295 m against 1.115 m
+    assert err.max() < dr_err.max()                 # 0.301 m against 1.115 m
+    assert ours_h < 0.5 * dr_h                      # 0.053 rad against 0.174 rad
+    assert summary['final_landmark_error_m'] < 1.0  # 0.27 m (1.62 m without the ranges, before prior_gate)
     # every covariance symmetric positive definite
     assert np.all(np.isfinite(P))
     np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
