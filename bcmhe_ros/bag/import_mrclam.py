@@ -24,15 +24,17 @@ header stamp, like a recording of ``sim_node``):
 * ``/wheel_speeds``: the command in force (zero-order hold: the newest odometry row at or
   before the grid stamp less ``command_delay``, :data:`COMMAND_DELAY` = 0.2 s by default: the
   robots act on a command about 0.2 s after it is logged) at every t_k,i = t_k + i dt_odo,
-  turned into wheel speeds with the iRobot Create's geometry (:data:`CREATE`): omega_r = (v + omega D/2) / R_r, omega_l =
-  (v - omega D/2) / R_l, the inverse of ``eq:diff_drive``, so f_dis integrates the commanded
+  turned into wheel speeds with the iRobot Create's geometry (:data:`CREATE`):
+  omega_r = (v + omega D/2) / R_r, omega_l = (v - omega D/2) / R_l, the inverse of
+  ``eq:diff_drive``, so f_dis integrates the commanded
   (v, omega) for any D, R (they only set the units of Q_odo). A grid stamp whose command is
   older than ``max_hold`` is a gap: no sample is written, and the estimator's input holds the
   previous sample (the same zero-order hold) and counts it (``odometry_gaps``).
 * ``/bearings``: one PointCloud2 per tick, empty when no camera frame fell into it. A frame at
   time t_f belongs to the nearest tick t_k (|t_f - t_k| <= dt_vis / 2); its bearings are
-  motion-compensated to t_k with the command in force (the same delay) and the measured range (the landmark at
-  r (cos phi, sin phi) in the body frame at t_f is moved by the robot's motion over t_f - t_k),
+  motion-compensated to t_k with the command in force (the same delay) and the measured range
+  (the landmark at r (cos phi, sin phi) in the body frame at t_f is moved by the robot's motion
+  over t_f - t_k),
   then turned into the body-frame unit vector (cos phi_k, sin phi_k); the cloud's ``range``
   field carries the range at t_k of the same compensated point (the estimator uses it only
   with ``landmark_init_range_sigma`` > 0, to place a new landmark). Barcodes map to subject
@@ -260,7 +262,7 @@ def truth_at(run: MrclamRun, t_ns: int, max_gap_ns: int) -> Optional[np.ndarray]
 def import_mrclam(directory: str, robot: int, output: str, dt_odo: float = 0.01,
                   dt_vis: float = 0.1, max_hold: float = 0.25, max_range: float = 0.0,
                   max_truth_gap: float = 0.1, duration: float = 0.0,
-                  command_delay: float = None) -> ImportReport:
+                  command_delay: Optional[float] = None) -> ImportReport:
     """Write robot ``robot`` of the MRCLAM run in ``directory`` to ``output`` (module doc);
     ``duration`` > 0 keeps only the first ``duration`` seconds; a command logged at t acts
     from t + ``command_delay`` (None: :data:`COMMAND_DELAY`)."""

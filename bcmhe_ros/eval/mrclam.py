@@ -30,8 +30,8 @@ the ground truth of the bag: position RMSE, heading RMSE, final landmark error (
 mapped landmarks), ANEES of the pose (3-dof NEES averaged over the ticks), per-tick latency
 p50 / p99, and, as a diagnostic, the position RMSE after the best rigid alignment of the whole
 track (:func:`aligned_rmse`: the error once the map's frame is taken out); beside wheel dead
-reckoning (the bag's wheel speeds through f_dis from the known
-initial pose, gaps held as the estimator holds them). It draws one figure per robot
+reckoning (the bag's wheel speeds through f_dis from the known initial pose, gaps held as the
+estimator holds them). It draws one figure per robot
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
 estimated landmarks), keeps each robot's row in ``<out>/mrclam_r<r>.json`` as it finishes,
 and prints the table (also ``<out>/mrclam_table.md``). With ``--isam2`` it also runs GTSAM
@@ -427,7 +427,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
-                      args.duration, args.isam2, args.calibrate_each, args.command_delay) for r in args.robots]
+                      args.duration, args.isam2, args.calibrate_each, args.command_delay)
+            for r in args.robots]
     table = format_table(rows)
     with open(os.path.join(args.out, 'mrclam_table.md'), 'w') as f:
         f.write(table + '\n')

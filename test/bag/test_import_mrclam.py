@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from bcmhe_ros.bag import run_bag
-from bcmhe_ros.bag.import_mrclam import (COMMAND_DELAY, CREATE, MrclamFormatError, compensated_bearing,
-                                         import_mrclam, main, wheel_speeds_of)
+from bcmhe_ros.bag.import_mrclam import (COMMAND_DELAY, CREATE, MrclamFormatError,
+                                         compensated_bearing, import_mrclam, main,
+                                         wheel_speeds_of)
 from bcmhe_ros.bag.mcap_io import read_messages, read_metadata, topics_and_types
 from bcmhe_ros.core.robot import diff_drive_numpy
 from bcmhe_ros.ros import conversions as conv
@@ -122,8 +123,8 @@ def test_command_delay_moves_the_commands_later(tmp_path):
     rep0 = import_mrclam(str(run), 1, str(tmp_path / 'r0.mcap'), command_delay=0.0)
     rep = import_mrclam(str(run), 1, str(tmp_path / 'r1.mcap'))
     assert COMMAND_DELAY == 0.2 and rep.command_delay == 0.2 and rep0.command_delay == 0.0
-    stamps = lambda p: [conv.wheel_speeds_from_msg(m).stamp_ns for m in messages(p, '/wheel_speeds')]
-    s0, s1 = stamps(tmp_path / 'r0.mcap'), stamps(tmp_path / 'r1.mcap')
+    s0, s1 = ([conv.wheel_speeds_from_msg(m).stamp_ns for m in messages(p, '/wheel_speeds')]
+              for p in (tmp_path / 'r0.mcap', tmp_path / 'r1.mcap'))
     end = rep.t0_ns + 300 * 10 ** 7
     assert s1 == [s + 2 * 10 ** 8 for s in s0 if s + 2 * 10 ** 8 < end]
     assert s1[0] == rep.t0_ns + 2 * 10 ** 8 and rep.odometry_gaps == 20 + 24

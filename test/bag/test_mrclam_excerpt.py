@@ -417,7 +417,7 @@ def test_run_bag_beats_dead_reckoning_with_spd_covariances(imported, estimates, 
     assert err[-1] < dr_err[-1]                     # 0.295 m against 1.115 m
     assert err.max() < dr_err.max()                 # 0.301 m against 1.115 m
     assert ours_h < 0.5 * dr_h                      # 0.053 rad against 0.174 rad
-    assert summary['final_landmark_error_m'] < 1.0  # 0.27 m (1.62 m without the ranges, before prior_gate)
+    assert summary['final_landmark_error_m'] < 1.0  # 0.27 m (1.62 m without the ranges)
     # every covariance symmetric positive definite
     assert np.all(np.isfinite(P))
     np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
