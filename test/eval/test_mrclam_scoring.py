@@ -34,3 +34,26 @@ def test_a_mirror_image_is_not_aligned_away():
     A = T.copy()
     A[:, 1] *= -1.0                               # a reflection is not a rigid motion
     assert aligned_rmse(A, T) > 0.5
+
+
+def test_fit_command_delay_finds_a_known_delay():
+    """A heading that follows the commanded turn rate 0.15 s late and 8 % weaker: the fit
+    returns that delay and gain, with a residual far below the one at zero delay."""
+    from bcmhe_ros.core.settings import EstimatorSettings
+    from bcmhe_ros.eval.mrclam import fit_command_delay
+    settings = EstimatorSettings()
+    rob, m, dt = settings.robot, settings.m, settings.dt_odo
+    K = 3000
+    rng = np.random.default_rng(3)
+    omega_cmd = np.repeat(rng.uniform(-1.0, 1.0, K * m // 50), 50)   # a new command every 0.5 s
+    wheels = np.stack([omega_cmd * rob.D / 2 / rob.R_r, -omega_cmd * rob.D / 2 / rob.R_l], 1)
+    delay = 15                                                          # samples: 0.15 s
+    acting = np.concatenate([np.zeros(delay), omega_cmd[:-delay]])
+    theta = np.concatenate([[0.0], np.cumsum(0.92 * acting * dt)])[::m]
+    stamps = [k * 10 ** 8 for k in range(K + 1)]
+    data = {'stamps': stamps, 'W': wheels.reshape(K, m, 2),
+            'truth': {t: np.array([0.0, 0.0, th]) for t, th in zip(stamps, theta)}}
+    fit = fit_command_delay(data, settings)
+    assert fit['command_delay'] == 0.15
+    assert abs(fit['turn_gain'] - 0.92) < 1e-9 and fit['turn_residual'] < 1e-9
+    assert fit['turn_residual_at_zero'] > 0.01
