@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable, Optional
 
 import casadi as ca
 import gtsam
@@ -59,6 +60,12 @@ BAG_WHEEL_COV_FLOOR = 1e-6
 """The same floor for ``run_isam2_wheels`` on recorded bags, where the robot stands still
 for seconds on a zero command (G Q_odo G^T = 0 exactly): with 1e-9 iSAM2 stopped with an
 indeterminate linear system at tick 1389 of MRCLAM robot 1; 1e-6 (std 1 mm per tick) runs."""
+BAG_HUBER = 1.345
+"""Huber kernel [whitened sigmas] on each bearing of ``run_isam2_wheels`` (real data): MRCLAM
+robot 3 holds misread markers 3 rad off (landmark 20 at ticks 2550-2557); with plain Gaussian
+bearings iSAM2's Gauss-Newton then left the basin (a 3 m jump in 5 ticks), relinearised all
+~2,500 poses every tick from there on (2 s per tick) and had not finished after 82 min.
+1.345 is the usual Huber constant (95 % efficiency on Gaussian residuals)."""
 
 
 # --- measurement model: values and analytic Jacobians ------------------------------------------
@@ -165,9 +172,15 @@ def wheel_factor(k0, k1, W, Sigma, wheel: WheelModel):
                               [k0, k1], err)
 
 
-def bearing_factor(kz, kl, y, R_vis):
-    """``eq:bearing``: e = y - h(z_k, l_j), covariance R_vis."""
+def bearing_factor(kz, kl, y, R_vis, huber: Optional[float] = None):
+    """``eq:bearing``: e = y - h(z_k, l_j), covariance R_vis; with ``huber`` = k the Huber
+    kernel on the whitened residual (quadratic up to k sigma, linear beyond: a misread marker
+    pulls with a bounded force)."""
     y = np.asarray(y, float).copy()
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(R_vis, float))
+    if huber is not None:
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber),
+                                               noise)
 
     def err(this, v, H):
         h, Hz, Hl = bearing_single(v.atVector(kz), v.atPoint2(kl))
@@ -176,8 +189,7 @@ def bearing_factor(kz, kl, y, R_vis):
             H[1] = -Hl
         return y - h
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.asarray(R_vis, float)),
-                              [kz, kl], err)
+    return gtsam.CustomFactor(noise, [kz, kl], err)
 
 
 def stacked_bearing_factor(kz, lkeys, Y, R_vis):
@@ -573,8 +585,10 @@ def landmark_prior_factor(kl, mean, cov):
 
 
 def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
-                     relinearize_threshold: float = 0.05,
-                     wheel_cov_floor: float = BAG_WHEEL_COV_FLOOR) -> dict:
+                     relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
+                     wheel_cov_floor: float = BAG_WHEEL_COV_FLOOR,
+                     huber: Optional[float] = BAG_HUBER, cov_every: int = 0,
+                     progress: Optional[Callable[[int, float], None]] = None) -> dict:
     """Causal iSAM2 on the measurements of an imported bag with no inertial stream.
 
     stamps (K+1,) ticks; W (K, m, 2) the wheel samples of each period (gaps held, as the
@@ -585,19 +599,23 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
     exactly the estimator's initialisation prior (``core.landmark_init.initialise_landmarks``:
     the measured range when ``landmark_init_range_sigma`` > 0), so no parallax gate is needed
     and both see the same information. The bearing gates of the estimator (field of view, then
-    ``bearing_offset``) are applied alike.
+    ``bearing_offset``) are applied alike. ``huber``: each bearing its own factor with that
+    Huber kernel (None: the plain Gaussian bearings, one stacked factor per tick).
+    ``progress(k, seconds of tick k)`` is called after each tick. ``cov_every`` n > 0: the
+    marginal covariance of z_k right after the update at k, for k % n == 0 (outside tick_s).
     Returns poses (K+1, 3) causal, tick_s (K+1,), landmarks {id: (2,)} after the last update,
-    failed (None or the reason, with the tick) — on a failure the poses stop there."""
+    pose_cov {k: (3, 3)}, failed (None or the reason, with the tick) — on a failure the poses
+    stop there."""
     from ..core.landmark_init import initialise_landmarks
     cfg = settings
     wheel = WheelModel(cfg)
     R_vis = np.asarray(cfg.R_vis, float)
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
-    params.relinearizeSkip = 1
+    params.relinearizeSkip = relinearize_skip
     isam = gtsam.ISAM2(params)
     fov = float(settings.bearing_max_angle)
-    poses, tick_s, mapped, failed = [], [], set(), None
+    poses, tick_s, mapped, failed, pose_cov = [], [], set(), None, {}
     z_prev = None
     for k, t in enumerate(stamps):
         t0 = time.perf_counter()
@@ -626,8 +644,10 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
                 mapped.add(j)
             seen_keys.append(L(j))
             seen_y.append(y)
-        if seen_keys:
+        if seen_keys and huber is None:
             graph.add(stacked_bearing_factor(X(k), seen_keys, np.stack(seen_y), R_vis))
+        for kl, y in zip(seen_keys if huber is not None else (), seen_y):
+            graph.add(bearing_factor(X(k), kl, y, R_vis, huber))
         try:
             isam.update(graph, values)
             z_prev = np.asarray(isam.calculateEstimateVector(X(k)), float)
@@ -636,8 +656,12 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
             break
         poses.append(z_prev.copy())
         tick_s.append(time.perf_counter() - t0)
+        if cov_every and k % cov_every == 0:
+            pose_cov[k] = np.asarray(isam.marginalCovariance(X(k)), float)
+        if progress is not None:
+            progress(k, tick_s[-1])
     est = isam.calculateEstimate() if failed is None else None
     landmarks = {j: np.asarray(est.atPoint2(L(j)), float) for j in sorted(mapped)} \
         if est is not None else {}
     return {"poses": np.array(poses), "tick_s": np.array(tick_s), "landmarks": landmarks,
-            "failed": failed}
+            "pose_cov": pose_cov, "failed": failed}

@@ -63,6 +63,8 @@ from ..ros import topics
 from ..ros.parameters import build_settings, ros_literal
 
 OUTLIER_SIGMAS = 6.0
+ISAM2_COV_EVERY = 10
+"""``score_isam2`` reads iSAM2's pose covariance every this many ticks (1 s)."""
 DELAY_NOTICE = 0.05
 """[s] ``calibrate`` suggests re-importing when the fitted command delay is at least this."""
 
@@ -249,9 +251,13 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> t
 def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
     """GTSAM iSAM2 on the same measurements of the bag (``gtsam_peers.run_isam2_wheels``),
     scored like ``score``: position / heading RMSE over the ticks with truth, final landmark
-    error (mean over its mapped landmarks), per-tick wall time p50 / p99."""
+    error (mean over its mapped landmarks), per-tick wall time p50 / p99, and ANEES of its
+    causal pose covariance (the marginal of z_k after the update at k, every ``ISAM2_COV_EVERY``
+    ticks): iSAM2 keeps every cross-covariance, so its ANEES says how far the noise model itself
+    (R_vis, Q_odo) is from the data."""
     from .gtsam_peers import run_isam2_wheels
-    out = run_isam2_wheels(data['stamps'], data['W'], data['frames'], settings, data['ranges'])
+    out = run_isam2_wheels(data['stamps'], data['W'], data['frames'], settings, data['ranges'],
+                           cov_every=ISAM2_COV_EVERY)
     P = out['poses']
     idx = [k for k, t in enumerate(data['stamps'][:len(P)]) if t in data['truth']]
     T = np.array([data['truth'][data['stamps'][k]] for k in idx])
@@ -260,7 +266,14 @@ def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
     lm = [np.linalg.norm(xy - np.asarray(data['landmarks'][j]))
           for j, xy in out['landmarks'].items() if j in data['landmarks']]
     ms = out['tick_s'] * 1e3
-    return {'isam2_position_rmse_m': float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
+    nees = []
+    for k, C in out['pose_cov'].items():
+        if data['stamps'][k] in data['truth']:
+            e = P[k] - data['truth'][data['stamps'][k]]
+            e[2] = wrap_angle(e[2])
+            nees.append(float(e @ np.linalg.solve(C, e)))
+    return {'isam2_anees': float(np.mean(nees)) if nees else float('nan'),
+            'isam2_position_rmse_m': float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
             'isam2_heading_rmse_rad': float(np.sqrt(np.mean(d[:, 2] ** 2))),
             'isam2_final_landmark_error_m': float(np.mean(lm)) if lm else float('nan'),
             'isam2_p50_ms': float(np.median(ms)), 'isam2_p99_ms': float(np.percentile(ms, 99)),
@@ -366,8 +379,9 @@ def format_table(rows: list) -> str:
                      f'{r["position_rmse_m"] / r["dr_position_rmse_m"]:.2f} |')
     if any('isam2_position_rmse_m' in r for r in rows):
         lines += ['', '| robot | iSAM2 pos RMSE [m] | iSAM2 heading RMSE [rad] | iSAM2 final '
-                  'landmark [m] | iSAM2 p50 / p99 [ms] | iSAM2 ticks | ours / iSAM2 |',
-                  '|' + '---|' * 7]
+                  'landmark [m] | iSAM2 ANEES | iSAM2 p50 / p99 [ms] | iSAM2 ticks | '
+                  'ours / iSAM2 |',
+                  '|' + '---|' * 8]
         for r in rows:
             if 'isam2_position_rmse_m' not in r:
                 continue
@@ -375,6 +389,7 @@ def format_table(rows: list) -> str:
             lines.append(f'| {r["robot"]} | {r["isam2_position_rmse_m"]:.3f} | '
                          f'{r["isam2_heading_rmse_rad"]:.3f} | '
                          f'{r["isam2_final_landmark_error_m"]:.3f} | '
+                         f'{r.get("isam2_anees", nan):.3g} | '
                          f'{r["isam2_p50_ms"]:.2f} / {r["isam2_p99_ms"]:.2f} | '
                          f'{r["isam2_ticks"]}{note} | '
                          f'{r["position_rmse_m"] / r["isam2_position_rmse_m"]:.2f} |')

@@ -158,3 +158,28 @@ def test_noise_free_recovery_isam2_and_batch_lm(use_wheels):
     assert max(np.linalg.norm(b["landmarks"][j] - tl[j]) for j in b["landmarks"]) < ltol
     assert len(b["landmarks"]) > 20
 
+
+
+def test_huber_bearing_factor_bounds_a_misread_marker():
+    """``bearing_factor(..., huber=k)``: the cost equals the Gaussian one for a residual inside
+    k sigma and grows linearly beyond it (k |r| - k^2 / 2 in whitened units), so a misread
+    marker 3 rad off (the MRCLAM case of ``BAG_HUBER``) pulls with a bounded force."""
+    from gtsam.symbol_shorthand import L, X
+    sigma = 0.01
+    R = np.eye(2) * sigma ** 2
+    z, l = np.array([0.3, -0.2, 0.4]), np.array([2.0, 1.0])
+    values = gtsam.Values()
+    values.insert(X(0), z)
+    values.insert(L(0), l)
+    h = np.asarray(gp.bearing_single(z, l)[0], float)
+    perp = np.array([-h[1], h[0]])
+    k = gp.BAG_HUBER
+    for angle in (0.5 * k * sigma, 3.0):              # inside the kernel, and a misread marker
+        y = np.cos(angle) * h + np.sin(angle) * perp   # the bearing rotated by `angle`
+        r = np.linalg.norm(y - h) / sigma              # whitened residual norm
+        plain = gp.bearing_factor(X(0), L(0), y, R).error(values)
+        robust = gp.bearing_factor(X(0), L(0), y, R, huber=k).error(values)
+        assert plain == pytest.approx(0.5 * r ** 2, rel=1e-9)
+        expected = 0.5 * r ** 2 if r <= k else k * r - 0.5 * k ** 2
+        assert robust == pytest.approx(expected, rel=1e-6)
+    assert robust < 0.02 * plain                       # 3 rad: r ~ 200 sigma, 1.3 %
