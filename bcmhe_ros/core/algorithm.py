@@ -56,18 +56,29 @@ class Algorithm1:
         self.settings = s = settings or EstimatorSettings()
         self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
-        self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo)
+        self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo, s.compile_functions, s.workers)
         self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
                                             s.chunk_size, s.workers, s.horizon + 1,
                                             s.compile_functions)
         self.state_stage = StateStage(s.state_iterations, s.Q_in, s.R_vis, self.models,
-                                      s.state_bearing_weight, s.compile_functions)
+                                      s.state_bearing_weight, s.compile_functions, s.workers)
         self._Rinv = np.linalg.inv(s.R_vis)
         self.window = Window(s.horizon)
         self.map = LandmarkMap()
         self._smoothed: dict = {}   # tick -> zeta* from the last state subproblem
+        self._where = np.full(0, -1, np.int64)    # map row -> row among the seen (scratch)
         self._last: Optional[TickEstimate] = None
         self.k = -1
+
+    GUARD_SCRATCH = ('_where',)
+    """Scratch the fault guard need not save (all -1 before and after every tick)."""
+
+    def changed_rows(self, ids) -> np.ndarray:
+        """The map rows a tick with the frame ``ids`` can change, for the fault guard (rows it
+        appends are dropped on a restore): the landmarks seen now and in the window (a tick
+        writes only those seen now; the window's are saved as a margin)."""
+        rows = [r.seen for r in self.window] + [self.map.known_rows(ids)]
+        return np.unique(np.concatenate(rows))
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -145,6 +156,8 @@ class Algorithm1:
 
     def close(self):
         self.landmark_stage.close()
+        self.state_stage.close()
+        self.arrival.close()
 
     def __enter__(self):
         return self
@@ -283,13 +296,18 @@ class Algorithm1:
     def _window_measurements(self, rows, frames):
         """Bearings Y (L, W, 2) and association A (L, W) of the seen landmarks over the window."""
         L, W = rows.size, len(frames)
-        where = np.full(len(self.map), -1, dtype=np.int64)
+        if self._where.size < len(self.map):         # grown by doubling: O(seen) per tick
+            self._where = np.full(max(2 * self._where.size, len(self.map)), -1, np.int64)
+        where = self._where
         where[rows] = np.arange(L)
         Yw = np.zeros((L, W, 2))
         Aw = np.zeros((L, W))
-        for w, (idx, y) in enumerate(frames):
-            r = where[idx]
-            sel = r >= 0
-            Yw[r[sel], w] = y[sel]
-            Aw[r[sel], w] = 1.0
+        try:
+            for w, (idx, y) in enumerate(frames):
+                r = where[idx]
+                sel = r >= 0
+                Yw[r[sel], w] = y[sel]
+                Aw[r[sel], w] = 1.0
+        finally:
+            where[rows] = -1                         # back to all -1 for the next tick
         return Yw, Aw

@@ -14,53 +14,152 @@ One call advances it from tick k-1 to tick k:
 
 Landmark covariances use the Joseph form (I-KH) P (I-KH)^T + K R' K^T: equal to the
 paper's P - K H P for the optimal gain and it keeps every block symmetric positive definite.
+
+Steps 2 and 3 are per landmark: each is one compiled CasADi function (H_z, H_l by AD) over
+chunks of ``CHUNK`` landmarks, called through ctypes (the GIL is released) and spread over a
+thread pool; the state correction's information terms are summed per chunk, then over the
+chunks in order, so the result does not depend on the number of workers.
 """
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
-from .models import Models
+from .casadi_eval import NativeFunction
+from .models import Models, bearing
+from .worker_pool import WorkerPool
+
+CHUNK = 512
+"""Landmarks per compiled call (fixed: the reduction order must not depend on the workers;
+large: a call must do enough work, ~0.15 ms, to pay for the GIL hand-over around it)."""
+PARALLEL_MIN_CHUNKS = 8
+"""Below this many chunks (4,096 landmarks seen) one thread does them all: measured with 2
+workers (``benchmark --dense``, ``paper``), the stage took 0.26 -> 0.33 ms at 1,000 seen and
+0.63 -> 0.62 ms at 3,000, the hand-over costing what the second thread saves."""
 
 
 def _sym(P):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
+def _inv2(S):
+    """Inverse of a 2x2 CasADi matrix (adjugate over determinant)."""
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    return ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
+
+
+def build_corrections():
+    """The two per-landmark corrections as CasADi functions (H_z, H_l from AD of eq:bearing):
+
+    ``landmark_correction(z, P+, R, l, P_ll) -> P_jj`` (eq:dist_param_update_2, Joseph form);
+    ``state_information(z, R, l, P_ll, a) -> H_z^T (R + H_l P_ll H_l^T)^-1 H_z`` (a = 0: zero).
+    """
+    z, l = ca.SX.sym("z", 3), ca.SX.sym("l", 2)
+    Pp, R, P = ca.SX.sym("Pp", 3, 3), ca.SX.sym("R", 2, 2), ca.SX.sym("P", 2, 2)
+    a = ca.SX.sym("a", 1)
+    h = bearing(z, l)
+    Hz, Hl = ca.jacobian(h, z), ca.jacobian(h, l)
+    Rp = R + Hz @ Pp @ Hz.T
+    K = P @ Hl.T @ _inv2(Hl @ P @ Hl.T + Rp)
+    IKH = ca.SX.eye(2) - K @ Hl
+    Pn = IKH @ P @ IKH.T + K @ Rp @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    info = Hz.T @ _inv2(R + Hl @ P @ Hl.T) @ Hz
+    return (ca.Function("landmark_correction", [z, Pp, R, l, P], [Pn]),
+            ca.Function("state_information", [z, R, l, P, a],
+                        [ca.if_else(a > 0.5, info, ca.SX.zeros(3, 3))]))
+
+
 class ArrivalCost:
     """The block-diagonal EKF covariance recursion (means come from the MHE, not the EKF)."""
 
-    def __init__(self, models: Models, R_vis: np.ndarray, Q_odo: np.ndarray):
+    def __init__(self, models: Models, R_vis: np.ndarray, Q_odo: np.ndarray,
+                 compile_functions: bool = True, workers: int = 1):
         self.models = models
         self.R_vis = np.asarray(R_vis, float)
         self.Q_odo = np.asarray(Q_odo, float)
+        landmark, state = build_corrections()
+        # z, P+ and R shared by a chunk; the state information summed over it
+        self._landmark, self._state = NativeFunction.many(
+            [landmark.map(f"landmark_correction_{CHUNK}", "serial", CHUNK, [0, 1, 2], []),
+             state.map(f"state_information_{CHUNK}", "serial", CHUNK, [0, 1], [0])],
+            compile_functions)
+        self._native = isinstance(self._landmark, NativeFunction)
+        self.workers = int(workers)
+        self._pool = WorkerPool(self.workers, "bcmhe_arrival")
+
+    def close(self):
+        self._pool.close()
+
+    def _chunks(self, f, shared, rows_in, outs):
+        """Evaluate f chunk by chunk: shared inputs (C-contiguous, column-major layout),
+        per-landmark inputs (n_pad, ...) and outputs (n_chunks or n_pad, ...) row-sliced."""
+        n_chunks = rows_in[0].shape[0] // CHUNK
+        if not self._native:
+            for c in range(n_chunks):
+                r = slice(c * CHUNK, (c + 1) * CHUNK)
+                res = f(*(x.ravel() for x in shared), *(x[r].ravel() for x in rows_in))
+                for o, v in zip(outs, res):
+                    step = o.shape[0] // n_chunks
+                    o[c * step:(c + 1) * step] = v.ravel(order="F").reshape(o[:step].shape)
+            return
+        sh = [x.ctypes.data for x in shared]
+        base = [(x.ctypes.data, x.strides[0] * CHUNK) for x in rows_in]
+        obase = [(o.ctypes.data, o.strides[0] * (o.shape[0] // n_chunks)) for o in outs]
+
+        def run(share):
+            for c in share:
+                f.call_addresses(sh + [b + c * w for b, w in base],
+                                 [b + c * w for b, w in obase])
+
+        if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
+            run(range(n_chunks))
+        else:
+            step = -(-n_chunks // self.workers)
+            self._pool.run(run, [range(a, min(a + step, n_chunks))
+                                 for a in range(0, n_chunks, step)])
+
+    @staticmethod
+    def _padded(L, P_ll):
+        """Rows padded to a multiple of CHUNK (a unit block far from any pose: finite, and
+        masked out where it would be summed); P_ll as column-major 2x2 blocks (= P_ll^T)."""
+        n = L.shape[0]
+        n_pad = -(-n // CHUNK) * CHUNK
+        Lp = np.zeros((n_pad, 2))
+        Lp[:n] = L
+        Lp[n:] = 1e6
+        Pt = np.empty((n_pad, 2, 2))
+        Pt[:n] = np.swapaxes(P_ll, 1, 2)
+        Pt[n:] = np.eye(2)
+        return Lp, Pt
 
     def predict(self, z_hat, P_zz, W):
         """z^+_k and Pi^+_zz,k from z_hat_{k-1}, Pi_zz,k-1 and the m wheel-speed samples W (m,2)."""
         z_plus, P_plus = self.models.predict_np(z_hat, P_zz, W, self.Q_odo)
         return z_plus, _sym(P_plus)
 
-    def _jacobians(self, z, L):
-        """H_z (n,2,3) and H_l (n,2,2) of eq:bearing at pose z for landmark positions L (n,2)."""
-        _, Hz, Hl = self.models.h_jac_batch(z, L)
-        return Hz, Hl
-
     def correct_landmarks(self, z_plus, P_plus, L, P_ll):
         """Corrected landmark blocks Pi_jj,k for the seen landmarks at L (n,2) with blocks P_ll."""
-        if L.shape[0] == 0:
+        n = L.shape[0]
+        if n == 0:
             return P_ll.copy()
-        Hz, Hl = self._jacobians(z_plus, L)
-        Rp = self.R_vis + Hz @ P_plus @ np.swapaxes(Hz, 1, 2)       # R_vis + H_z Pi+ H_z^T
-        S = Hl @ P_ll @ np.swapaxes(Hl, 1, 2) + Rp
-        K = P_ll @ np.swapaxes(Hl, 1, 2) @ np.linalg.inv(S)
-        IKH = np.eye(2) - K @ Hl
-        P_new = IKH @ P_ll @ np.swapaxes(IKH, 1, 2) + K @ Rp @ np.swapaxes(K, 1, 2)
-        return _sym(P_new)
+        Lp, Pt = self._padded(np.asarray(L, float), np.asarray(P_ll, float))
+        out = np.empty_like(Pt)                  # symmetric: column-major = row-major
+        self._chunks(self._landmark, [np.ascontiguousarray(z_plus, float),
+                                      np.ascontiguousarray(np.asarray(P_plus, float).T),
+                                      np.ascontiguousarray(self.R_vis.T)], [Lp, Pt], [out])
+        return out[:n]
 
     def correct_state(self, z_plus, P_plus, L, P_ll):
         """Corrected Pi_zz,k from Pi^+_zz with the seen landmarks at L (n,2), blocks P_ll."""
-        if L.shape[0] == 0:
+        n = L.shape[0]
+        if n == 0:
             return P_plus.copy()
-        Hz, Hl = self._jacobians(z_plus, L)
-        S = self.R_vis + Hl @ P_ll @ np.swapaxes(Hl, 1, 2)           # R_vis + H_l Pi_ll H_l^T
-        info = np.linalg.inv(P_plus) + np.einsum("nai,nab,nbj->ij", Hz, np.linalg.inv(S), Hz)
+        Lp, Pt = self._padded(np.asarray(L, float), np.asarray(P_ll, float))
+        A = np.zeros(Lp.shape[0])
+        A[:n] = 1.0
+        sums = np.empty((Lp.shape[0] // CHUNK, 3, 3))
+        self._chunks(self._state, [np.ascontiguousarray(z_plus, float),
+                                   np.ascontiguousarray(self.R_vis.T)], [Lp, Pt, A], [sums])
+        info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
         return _sym(np.linalg.inv(_sym(info)))

@@ -12,9 +12,12 @@ modified), the map and conditional rows of the landmarks the tick can touch (tho
 window and of the new frame) and the row counts (rows a tick adds are dropped on restore),
 the warm-start dict and the tick counter: O(window landmarks), not O(map). Other engines
 (the paper's profiles, the batch MHE, whose window records are never modified after they are
-pushed) keep their window's record list, a copy of the map's rows (O(map), as each of their
-window records already is) and shallow copies of their other state; their helpers (models,
-compiled functions, settings) are not copied. This module never imports rclpy.
+pushed) keep their window's record list, a copy of the map's rows and shallow copies of their
+other state; their helpers (models, compiled functions, settings) are not copied. Of the map,
+an engine with ``changed_rows(ids)`` (Algorithm 1) has only those rows copied, O(window
+landmarks); the others all rows, O(map). Attributes named in the engine's ``GUARD_SCRATCH``
+(scratch arrays that are the same before and after every tick) are not copied. This module
+never imports rclpy.
 """
 from __future__ import annotations
 
@@ -64,11 +67,16 @@ def snapshot(engine, ids) -> tuple:
         return ('anchored', window, engine.map.snapshot(rows), engine.attachments.snapshot(rows),
                 dict(engine._warm), engine._last, engine.k)
     state = {}
+    scratch = getattr(engine, 'GUARD_SCRATCH', ())
     for name, value in vars(engine).items():
+        if name in scratch:
+            continue
         if hasattr(value, '_records'):                    # core.window.Window
             state[name] = ('window', list(value._records))
         elif isinstance(value, LandmarkMap):
-            state[name] = ('map', value.snapshot(np.arange(len(value))))
+            rows = engine.changed_rows(ids) if hasattr(engine, 'changed_rows') \
+                else np.arange(len(value))
+            state[name] = ('map', value.snapshot(rows))
         elif isinstance(value, (dict, list, deque)):
             state[name] = ('value', copy.copy(value))
         elif isinstance(value, np.ndarray):

@@ -7,19 +7,19 @@ iterations"), warm-started at the latest estimate. The iterations are unrolled i
 CasADi SX function whose Jacobian dh/dl comes from CasADi's AD; it is mapped over a fixed
 batch of ``chunk`` landmarks. The work split is planned by ``plan_chunks`` (pure); the
 chunks are compiled C called through ctypes (``core.casadi_eval.NativeFunction``), which
-releases the GIL, so the shares of a ``ThreadPoolExecutor`` really run in parallel. Every landmark is computed by
+releases the GIL, so the shares of the ``WorkerPool`` really run in parallel. Every landmark is computed by
 the same scalar code whatever chunk it lands in, so results are bit-identical for any
 number of workers.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import numpy as np
 
 from .casadi_eval import NativeFunction
 from .models import bearing
+from .worker_pool import WorkerPool
 
 
 def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
@@ -127,8 +127,7 @@ class LandmarkStage:
         # compiled function, called through ctypes so worker threads run in parallel.
         maps = [single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []) for n in self.sizes]
         self._mapped = dict(zip(self.sizes, NativeFunction.many(maps, compile_functions)))
-        self._pool = ThreadPoolExecutor(max_workers=self.workers,
-                                        thread_name_prefix="bcmhe_landmark") if self.workers > 1 else None
+        self._pool = WorkerPool(self.workers, "bcmhe_landmark")
 
     def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
         """Solve L independent landmark subproblems over a window of W <= N+1 states.
@@ -174,14 +173,8 @@ class LandmarkStage:
                                              [out[a:b]])
                 result[first:first + k] = out[a:e]
 
-        if self._pool is None or len(groups) == 1:
-            for group in groups:
-                run(group)
-        else:
-            list(self._pool.map(run, groups))
+        self._pool.run(run, groups)
         return result
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        self._pool.close()

@@ -4,20 +4,45 @@
         + sum_l sum_j a_l^j ||y_l^j - h(zeta_l, l_hat_k^j)||^2_{R_vis^-1},
     with d_l = zeta_{l+1} - zeta_l - u_l eliminated.
 
-Solved by a fixed number of Gauss-Newton iterations. One CasADi function per window shape
-(W states, at most M bearings per state, M rounded up to a bucket) returns the Gauss-Newton
-system J^T J, J^T r and the cost, with J from CasADi's AD; numpy solves the 3W x 3W system.
+Solved by a fixed number of Gauss-Newton iterations. The bearings' part of the Gauss-Newton
+system (J^T J, J^T r and the cost, J from CasADi's AD) is summed per window state by one
+compiled function over chunks of ``CHUNK`` bearings of one state, called through ctypes (the
+GIL is released) and spread over a thread pool; numpy solves the 3W x 3W system.
 """
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction, compiled
+from .casadi_eval import NativeFunction
 from .models import bearing
+from .worker_pool import WorkerPool
 
-BUCKET = 64
-"""The number of window bearings is rounded up to a multiple of this, to reuse built maps."""
+CHUNK = 128
+BIG_CHUNK = 1024
+"""Bearings of one window state per compiled call: a state's bearings are cut into chunks of
+BIG_CHUNK while at least BIG_MIN of them are left, the rest into chunks of CHUNK (the last
+chunk padded with unseen slots, which add exact zeros). The cut depends on the counts only, so
+every per-state sum is the same whatever the number of workers: each call sums its chunk in
+order, and the chunks' sums are added by one matrix product that does not depend on who
+evaluated them. Big chunks: a call must do enough work (~40 us) to pay for the GIL hand-over
+around it when two threads take turns."""
+BIG_MIN = 640
+PARALLEL_MIN_BIG = 8
+"""Below this many big chunks in a window (~800 landmarks seen over N = 10) one thread
+evaluates them all: handing work to the pool costs more than it saves."""
+
+
+def plan_state_chunks(counts) -> list:
+    """(state, first row, size) of every chunk; each state's rows start where the previous
+    state's padded chunks end. Pure: depends on the per-state bearing counts only."""
+    out, row = [], 0
+    for t, n in enumerate(int(c) for c in counts):
+        while n > 0:
+            size = BIG_CHUNK if n >= BIG_MIN else CHUNK
+            out.append((t, row, size))
+            row, n = row + size, n - min(n, size)
+    return out
 
 
 def build_bearing_block() -> ca.Function:
@@ -63,7 +88,8 @@ class StateStage:
     """
 
     def __init__(self, iterations: int, Q_in: np.ndarray, R_vis: np.ndarray, models=None,
-                 bearing_weight: str = "paper", compile_functions: bool = True):
+                 bearing_weight: str = "paper", compile_functions: bool = True,
+                 workers: int = 1):
         self.iterations = int(iterations)
         self.R_vis = np.asarray(R_vis, float)
         self.S_in = sqrt_information(Q_in)
@@ -71,15 +97,18 @@ class StateStage:
         self.S_vis = sqrt_information(R_vis)
         self.models = models
         self.bearing_weight = bearing_weight
-        self._block = compiled(build_bearing_block(), compile_functions)
-        self._maps = {}
+        # z (input 0) is shared by the chunk (one window state); all three outputs are summed.
+        block = build_bearing_block()
+        self._chunk = dict(zip((CHUNK, BIG_CHUNK), NativeFunction.many(
+            [block.map(f"state_bearings_{n}", "serial", n, [0], [0, 1, 2])
+             for n in (CHUNK, BIG_CHUNK)], compile_functions)))
+        self._native = isinstance(self._chunk[CHUNK], NativeFunction)
+        self.workers = int(workers)
+        self._pool = WorkerPool(self.workers, "bcmhe_state")
         self._inertial_H = {}
 
-    def mapped(self, n: int) -> BufferedFunction:
-        f = self._maps.get(n)
-        if f is None:
-            f = self._maps[n] = BufferedFunction(self._block.map(n, "serial"))
-        return f
+    def close(self):
+        self._pool.close()
 
     def _weights(self, Zb, Lb, P_ll):
         """(n,2,2) square-root weights of the window's bearings."""
@@ -112,39 +141,48 @@ class StateStage:
         W = Z0.shape[0]
         U = np.asarray(U, float).reshape(-1, 3)
         counts = np.array([len(f[0]) for f in frames], dtype=np.int64)
-        t_of = np.repeat(np.arange(W), counts)
-        n = t_of.size
-        cap = max(BUCKET, -(-n // BUCKET) * BUCKET)
+        n = int(counts.sum())
+        plan = plan_state_chunks(counts)
+        n_chunks = len(plan)
+        state_of = np.array([c[0] for c in plan], dtype=np.int64)
+        first = [next((r for t, r, _ in plan if t == s), 0) for s in range(W)]
+        cap = plan[-1][1] + plan[-1][2] if plan else 0
         Lb = np.zeros((cap, 2))
         Yb = np.zeros((cap, 2))
-        Ab = np.zeros((1, cap))
-        if n:
-            Lb[:n] = np.concatenate([f[0] for f in frames])
-            Yb[:n] = np.concatenate([f[1] for f in frames])
-        Ab[0, :n] = 1.0
-        Sb = np.zeros((cap, 2, 2))
-        Sb[n:] = np.eye(2)
-        if n:
-            Sb[:n] = self._weights(Z0[t_of], Lb[:n], np.concatenate([f[2] for f in frames]))
-        S_cols = Sb.transpose(1, 0, 2).reshape(2, -1)
-        # seg sums the per-bearing Gauss-Newton blocks of each window state (padding: none).
-        seg = np.zeros((W, cap))
-        seg[t_of, np.arange(n)] = 1.0
-        t_pad = np.concatenate([t_of, np.zeros(cap - n, dtype=np.int64)])
-        f = self.mapped(cap)
+        Ab = np.zeros(cap)
+        St = np.empty((cap, 2, 2))                         # S^T: column-major 2x2 blocks
+        for (Lm, Y, _P), a, c in zip(frames, first, counts.tolist()):
+            Lb[a:a + c], Yb[a:a + c], Ab[a:a + c] = Lm, Y, 1.0
+        if self.bearing_weight != "landmark_inflated":
+            St[:] = self.S_vis.T
+        elif n:
+            St[:] = np.eye(2)
+            rows = np.concatenate([a + np.arange(c) for a, c in zip(first, counts.tolist())])
+            t_of = np.repeat(np.arange(W), counts)
+            St[rows] = np.swapaxes(self._weights(Z0[t_of], Lb[rows],
+                                                 np.concatenate([f[2] for f in frames])), 1, 2)
+        # seg sums the chunks' Gauss-Newton blocks into their window states.
+        seg = np.zeros((W, n_chunks))
+        seg[state_of, np.arange(n_chunks)] = 1.0
+        JtJ = np.empty((n_chunks, 9))
+        Jtr = np.empty((n_chunks, 3))
+        cost_c = np.empty(n_chunks)
         I_prior = np.linalg.inv(P_prior)
         I_prior = 0.5 * (I_prior + I_prior.T)
         H0 = self._inertial_hessian(W).copy()
         H0[:3, :3] += I_prior
         diag = np.arange(W)
         Z = np.array(Z0, dtype=float)
+        shares = self._shares(plan)
         cost = np.nan
         for _ in range(self.iterations):
-            JtJ, Jtr, c = f(Z[t_pad].T, Lb.T, Yb.T, Ab, S_cols)
-            blocks = seg @ JtJ.reshape(3, cap, 3).transpose(1, 0, 2).reshape(cap, 9)
-            g = seg @ Jtr.T
+            Zc = np.ascontiguousarray(Z)
+            self._evaluate(shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+            # column-major 3x3 per chunk -> row-major per state
+            blocks = (seg @ JtJ).reshape(W, 3, 3).transpose(0, 2, 1)
+            g = seg @ Jtr
             H = H0.copy()
-            H.reshape(W, 3, W, 3)[diag, :, diag, :] += blocks.reshape(W, 3, 3)
+            H.reshape(W, 3, W, 3)[diag, :, diag, :] += blocks
             # prior and inertial residuals: gradient J^T r in the same sign convention
             e0 = Z[0] - z_prior
             g[0] += I_prior @ e0
@@ -152,6 +190,44 @@ class StateStage:
             gd = d @ self.I_in.T
             g[1:] += gd
             g[:-1] -= gd
-            cost = float(np.sum(c)) + float(e0 @ I_prior @ e0) + float(np.sum(gd * d))
+            cost = float(np.sum(cost_c)) + float(e0 @ I_prior @ e0) + float(np.sum(gd * d))
             Z = Z + np.linalg.solve(H, -g.reshape(-1)).reshape(W, 3)
         return Z, cost
+
+    def _shares(self, plan) -> list:
+        """Contiguous runs of chunk indices, one per worker, balanced by rows (one run below
+        PARALLEL_MIN_BIG big chunks)."""
+        n = len(plan)
+        big = sum(1 for c in plan if c[2] == BIG_CHUNK)
+        if not self._pool.parallel or big < PARALLEL_MIN_BIG:
+            return [range(n)]
+        total = plan[-1][1] + plan[-1][2]
+        cuts = [0]
+        for w in range(1, self.workers):
+            target = total * w / self.workers
+            cuts.append(next((i for i, c in enumerate(plan) if c[1] >= target), n))
+        cuts.append(n)
+        return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+    def _evaluate(self, shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
+        """Each chunk's summed J^T J, J^T r and cost into row c of JtJ, Jtr, cost_c."""
+        if not self._native:                              # no compiler: CasADi's own call
+            for c, (t, r, size) in enumerate(plan):
+                rows = slice(r, r + size)
+                # C-order rows are the column-major layout of the mapped inputs
+                a, b, e = self._chunk[size](Zc[t], Lb[rows].ravel(), Yb[rows].ravel(),
+                                            Ab[rows], St[rows].ravel())
+                JtJ[c], Jtr[c], cost_c[c] = a.ravel(order="F"), b.ravel(), e.item()
+            return
+        z0, l0, y0, a0, s0 = (x.ctypes.data for x in (Zc, Lb, Yb, Ab, St))
+        o0, o1, o2 = (x.ctypes.data for x in (JtJ, Jtr, cost_c))
+        calls = [(self._chunk[size].call_addresses,
+                  (z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s0 + 32 * r),
+                  (o0 + 72 * c, o1 + 24 * c, o2 + 8 * c)) for c, (t, r, size) in enumerate(plan)]
+
+        def run(share):
+            for c in share:
+                f, ins, outs = calls[c]
+                f(ins, outs)
+
+        self._pool.run(run, shares)

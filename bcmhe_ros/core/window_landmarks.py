@@ -25,7 +25,6 @@ sum_j H_zl,j M_j g_l,j that the reduced state system of the Gauss-Newton step ne
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import numpy as np
@@ -33,6 +32,7 @@ import numpy as np
 from .batched import inv2, left2
 from .casadi_eval import NativeFunction
 from .models import bearing
+from .worker_pool import WorkerPool
 
 CHUNK = 16
 """Landmarks per compiled call (fixed: the reduction order must not depend on the workers)."""
@@ -138,9 +138,7 @@ class LandmarkBlocks:
         whole = single.map(f"landmark_block_{BLOCK}", "serial", BLOCK, [1, 9], [3, 4, 5])
         self._chunk, self._block = NativeFunction.many([mapped, whole], compile_functions)
         self.workers = int(workers)
-        self._pool = ThreadPoolExecutor(max_workers=self.workers,
-                                        thread_name_prefix="bcmhe_window") \
-            if self.workers > 1 else None
+        self._pool = WorkerPool(self.workers, "bcmhe_window")
 
     def evaluate(self, Lx, Z, Y, A, E, l0, G, SC, za, SV, F, B, p0=None, reduced: bool = False):
         """Lx (L,2), Z (w,3) window states (w <= W_max), Y (L,w,2), A (L,w), E (L,w), l0 (L,2),
@@ -164,17 +162,15 @@ class LandmarkBlocks:
         shared data and write its own rows, so results do not depend on the workers."""
         n_blocks = max(1, -(-L // BLOCK))
         spans = [(i * BLOCK, min(L, (i + 1) * BLOCK)) for i in range(n_blocks)]
-        if self._pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
+        if not self._pool.parallel or n_blocks < PARALLEL_MIN_BLOCKS:
             return [fn(a, b) for a, b in spans]
         share = -(-n_blocks // self.workers)
-        parts = self._pool.map(lambda part: [fn(a, b) for a, b in part],
+        parts = self._pool.run(lambda part: [fn(a, b) for a, b in part],
                                [spans[i:i + share] for i in range(0, n_blocks, share)])
         return [r for part in parts for r in part]
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        self._pool.close()
 
 
 class PackedLandmarks:
@@ -277,12 +273,11 @@ class PackedLandmarks:
                     Sg[blk] = Kt.T @ g_l[a:b].reshape(-1)
 
         pool = self.blocks._pool
-        if pool is None or n_blocks < PARALLEL_MIN_BLOCKS:
+        if not pool.parallel or n_blocks < PARALLEL_MIN_BLOCKS:
             run(range(n_blocks))
         else:
             share = -(-n_blocks // self.blocks.workers)
-            list(pool.map(run, [range(s, min(s + share, n_blocks))
-                                for s in range(0, n_blocks, share)]))
+            pool.run(run, [range(s, min(s + share, n_blocks)) for s in range(0, n_blocks, share)])
         Hzz, gz, total = H_zz[0].copy(), g_z[0].copy(), float(cost[0, 0])
         for c in range(1, n_chunks):                     # chunk order, whatever the workers
             Hzz += H_zz[c]

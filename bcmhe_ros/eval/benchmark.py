@@ -7,15 +7,17 @@
    at 1 and 2 worker threads, with a check that both give bit-identical estimates.
 3. The solver choice: CasADi's IPOPT and sqpmethod against our Gauss-Newton on one problem.
 
-``--dense``: the whole tick of the default estimator with 100, 300, 1000 and 3000 landmarks
-seen per tick (the suite's dense map made denser), at 1 and 2 workers: p50/p99 of the tick,
-the per-stage medians, the speed-up, and a check that the estimates are bit-identical.
+``--dense``: the whole tick of the default estimator and of Algorithm 1 (``paper``, N = 10)
+with 100, 300, 1000 and 3000 landmarks seen per tick (the suite's dense map made denser), at
+1 and 2 workers: p50/p99 of the tick, the per-stage medians, the speed-up, and a check that
+the estimates are bit-identical.
 ``--map-size``: the per-tick cost with 1,000, 10,000 and 100,000 landmarks in the map at the
 same ~33 seen per tick (the circle, its map padded at tick 0 with landmarks never seen again),
 default profile and ``paper``, and the estimator's memory per mapped landmark.
 
     python -m bcmhe_ros.eval.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
     python -m bcmhe_ros.eval.benchmark --dense [--seen 100 300 1000 3000] [--duration 6]
+                                       [--dense-profiles anchored paper]
     python -m bcmhe_ros.eval.benchmark --map-size
 """
 from __future__ import annotations
@@ -25,6 +27,7 @@ import dataclasses
 import os
 import platform
 import time
+from typing import Optional
 
 import numpy as np
 
@@ -56,18 +59,30 @@ def tick_latency(scenario: str, workers: int, seed: int = 0, horizon: int = 10,
 STAGES = ("bookkeeping", "solve", "covariance", "landmark_blocks")
 """The default estimator's stages (``TickEstimate.timing``; landmark_blocks is the part of
 solve + covariance spread over the workers)."""
+ALGORITHM1_STAGES = ("bookkeeping", "landmarks", "state", "arrival_cost")
+"""Algorithm 1's stages (``paper``): the landmark subproblems, the state subproblem, the
+arrival cost's EKF step; all three spread their per-landmark / per-bearing work over the
+workers."""
 
 
-def _timed_run(ticks, settings, skip: int, keep: bool = True):
+def _timed_run(ticks, settings, skip: int, keep: bool = True, stages=STAGES):
     """Per-tick stage times [ms] (ticks after the first ``skip``) and the estimates (with
-    ``keep``; else the last only)."""
-    times, estimates = {k: [] for k in STAGES + ("total",)}, []
-    for tick, e in feed_ticks(ticks, settings):
+    ``keep``; else the last only). ``step``: the wall time of the whole tick through the
+    TickAssembler (its checks, ``BcdMhe``'s fault guard, the estimator)."""
+    times, estimates = {k: [] for k in tuple(stages) + ("total", "step")}, []
+    feed = iter(feed_ticks(ticks, settings))
+    while True:
+        t0 = time.perf_counter()
+        try:
+            tick, e = next(feed)
+        except StopIteration:
+            break
+        wall = time.perf_counter() - t0
         if keep or tick.k == len(ticks) - 1:
             estimates.append((e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances))
         if tick.k > skip:
             for key in times:
-                times[key].append(e.timing.get(key, np.nan) * 1e3)
+                times[key].append((wall if key == "step" else e.timing.get(key, np.nan)) * 1e3)
     return {k: np.array(v) for k, v in times.items()}, estimates
 
 
@@ -84,7 +99,9 @@ def dense_ticks(seen: int, duration: float, seed: int = 0):
     return cfg, Simulator(cfg, seed=seed).run()
 
 
-def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
+def dense_tick_table(seen_counts, duration: float, repeats: int = 2,
+                     profile_name: str = DEFAULT_PROFILE, horizon: Optional[int] = None,
+                     stages=STAGES):
     """Rows of the --dense table. Each configuration runs ``repeats`` times, interleaved
     (1, 2, 1, 2 workers), and each tick's time is the smallest over the repeats (the VM's
     speed drifts between runs)."""
@@ -92,13 +109,15 @@ def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
     for seen in seen_counts:
         cfg, ticks = dense_ticks(seen, duration)
         n_seen = np.mean([t.bearings.ids.size for t in ticks[1:]])
-        skip = profile(DEFAULT_PROFILE).horizon       # after the window has filled
+        skip = horizon or profile(profile_name).horizon       # after the window has filled
         runs = {1: [], 2: []}
         for _ in range(repeats):
             for workers in (1, 2):
                 runs[workers].append(_timed_run(
-                    ticks, settings_for_scenario(cfg, workers=workers, max_frame_points=10 ** 6),
-                    skip))
+                    ticks, settings_for_scenario(cfg, profile_name, workers=workers,
+                                                 max_frame_points=10 ** 6,
+                                                 **({"horizon": horizon} if horizon else {})),
+                    skip, stages=stages))
         out = {}
         for workers, rs in runs.items():
             best = {k: np.min([r[0][k] for r in rs], axis=0) for k in rs[0][0]}
@@ -109,20 +128,23 @@ def dense_tick_table(seen_counts, duration: float, repeats: int = 2):
 
 
 def map_size_table(sizes=(1000, 10000, 100000), profiles=(DEFAULT_PROFILE, "paper"),
-                   duration: float = 30.0, repeats: int = 2):
+                   duration: float = 30.0, repeats: int = 3):
     """Per-tick cost [ms] (p50, p99) at the same landmarks seen, with ``size`` landmarks in the
     map: the circle's tick 0 also 'sees' size - 100 extra landmarks (unit bearings spread over
     the circle) that are never seen again; ticks after 2N are timed (``timing['total']``, which
-    includes handing out the map with the estimate). Also the estimator's memory per mapped
-    landmark: traced allocations (``tracemalloc``, an untimed run) after 2N + 5 ticks, the
-    difference between the largest and the smallest map over their difference in size."""
+    includes handing out the map with the estimate, and the whole step through the
+    TickAssembler and the fault guard). The sizes run interleaved, ``repeats`` rounds, each
+    tick's best over them, so the VM's drift falls on every size alike. Also the estimator's
+    memory per mapped landmark: traced allocations (``tracemalloc``, an untimed run) after
+    2N + 5 ticks, the difference between the largest and the smallest map over their
+    difference in size."""
     cfg = load_scenario("circle", overrides={"duration": duration})
     ticks = Simulator(cfg, seed=0).run()
     rows = []
     for name in profiles:
         settings = settings_for_scenario(cfg, name, max_frame_points=10 ** 6)  # tick 0: the pad
         skip = 2 * settings.horizon + 1
-        memory = {}
+        feeds = {}
         for size in sizes:
             t0 = ticks[0]
             extra = size - cfg.landmarks.count
@@ -131,17 +153,21 @@ def map_size_table(sizes=(1000, 10000, 100000), profiles=(DEFAULT_PROFILE, "pape
             Y = np.concatenate([t0.bearings.bearings, np.stack([np.cos(ang), np.sin(ang)], 1)])
             first = dataclasses.replace(t0, bearings=dataclasses.replace(t0.bearings, ids=ids,
                                                                          bearings=Y))
-            feed = [first] + list(ticks[1:])
-            best = None
-            for _ in range(repeats):
-                times, est = _timed_run(feed, settings, skip, keep=False)
-                best = times["total"] if best is None else np.minimum(best, times["total"])
-            n_map = est[-1][2].shape[0]
-            del est
-            memory[size] = _traced_bytes(feed[:skip + 5], settings)
-            seen = np.mean([t.bearings.ids.size for t in ticks[skip + 1:]])
-            rows.append((name, size, n_map, seen, np.percentile(best, 50),
-                         np.percentile(best, 99)))
+            feeds[size] = [first] + list(ticks[1:])
+        best, step, n_map = {}, {}, {}
+        for _ in range(repeats):
+            for size in sizes:
+                times, est = _timed_run(feeds[size], settings, skip, keep=False)
+                best[size] = np.minimum(best.get(size, np.inf), times["total"])
+                step[size] = np.minimum(step.get(size, np.inf), times["step"])
+                n_map[size] = est[-1][2].shape[0]
+                del est
+        memory = {size: _traced_bytes(feeds[size][:skip + 5], settings) for size in sizes}
+        seen = np.mean([t.bearings.ids.size for t in ticks[skip + 1:]])
+        for size in sizes:
+            rows.append((name, size, n_map[size], seen, np.percentile(best[size], 50),
+                         np.percentile(best[size], 99), np.percentile(step[size], 50),
+                         np.percentile(step[size], 99)))
         lo, hi = min(sizes), max(sizes)
         rows.append((name, "bytes per landmark", (memory[hi] - memory[lo]) / (hi - lo)))
     return rows
@@ -243,7 +269,11 @@ def main(argv=None):
     parser.add_argument("--horizon", type=int, default=10, help="N of the tick-latency rows "
                         "(the default profile also runs at its own N) and the landmark stage")
     parser.add_argument("--dense", action="store_true",
-                        help="whole-tick cost of the default estimator at many landmarks seen")
+                        help="whole-tick cost of the default estimator and of Algorithm 1 at "
+                             "many landmarks seen")
+    parser.add_argument("--dense-profiles", nargs="+", default=[DEFAULT_PROFILE, "paper"],
+                        choices=[DEFAULT_PROFILE, "paper"],
+                        help="which --dense tables: the default estimator, Algorithm 1 (paper)")
     parser.add_argument("--seen", type=int, nargs="+", default=[100, 300, 1000, 3000],
                         help="landmarks seen per tick for --dense")
     parser.add_argument("--duration", type=float, default=6.0,
@@ -260,38 +290,54 @@ def main(argv=None):
           f"python {platform.python_version()}")
     if args.dense:
         n = profile(DEFAULT_PROFILE).horizon
-        print(f"\n## Whole tick, default profile ({DEFAULT_PROFILE}, N = {n}), dense map, "
-              f"{args.duration:g} s runs (ticks after the window filled; each tick's best of 2 "
-              f"interleaved runs)\n")
-        print("| seen per tick | workers | p50 [ms] | p99 [ms] | bookkeeping | solve | "
-              "covariance | of which landmark blocks | speed-up (p50) | bit-identical |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for n_seen, out, identical in dense_tick_table(args.seen, args.duration):
-            p1 = np.percentile(out[1]["total"], 50)
-            for workers in (1, 2):
-                t = out[workers]
-                p50 = np.percentile(t["total"], 50)
-                med = " | ".join(f"{np.median(t[k]):.2f}" for k in STAGES)
-                print(f"| {n_seen:.0f} | {workers} | {p50:.2f} | "
-                      f"{np.percentile(t['total'], 99):.2f} | {med} | {p1 / p50:.2f}x | "
-                      f"{identical} |")
+        tables = [(f"default profile ({DEFAULT_PROFILE}, N = {n})", DEFAULT_PROFILE, None,
+                   STAGES, "bookkeeping | solve | covariance | of which landmark blocks"),
+                  (f"Algorithm 1 (paper, N = {args.horizon})", "paper", args.horizon,
+                   ALGORITHM1_STAGES, "bookkeeping | landmark subproblems | state subproblem | "
+                   "arrival cost")]
+        for title, name, horizon, stages, header in tables:
+            if name not in args.dense_profiles:
+                continue
+            print(f"\n## Whole tick, {title}, dense map, {args.duration:g} s runs (ticks "
+                  f"after the window filled; each tick's best of 2 interleaved runs; stages are "
+                  f"medians [ms])\n")
+            print(f"| seen per tick | workers | p50 [ms] | p99 [ms] | {header} | "
+                  "speed-up (p50) | bit-identical |")
+            print("|---|---|---|---|---|---|---|---|---|---|")
+            for n_seen, out, identical in dense_tick_table(args.seen, args.duration,
+                                                           profile_name=name, horizon=horizon,
+                                                           stages=stages):
+                p1 = np.percentile(out[1]["total"], 50)
+                for workers in (1, 2):
+                    t = out[workers]
+                    p50 = np.percentile(t["total"], 50)
+                    med = " | ".join(f"{np.median(t[k]):.2f}" for k in stages)
+                    print(f"| {n_seen:.0f} | {workers} | {p50:.2f} | "
+                          f"{np.percentile(t['total'], 99):.2f} | {med} | {p1 / p50:.2f}x | "
+                          f"{identical} |", flush=True)
         return 0
     if args.map_size:
-        print("\n## Map size: the same landmarks seen, more in the map (circle, 1 worker; each "
-              "tick's best of 2 runs; per-tick time including the estimate's hand-out)\n")
+        print("\n## Map size: the same landmarks seen, more in the map (circle, 1 worker; sizes "
+              "interleaved, each tick's best of 3 rounds; per-tick time including the "
+              "estimate's hand-out)\n",
+              flush=True)
         print("| profile | landmarks in the map | seen per tick | p50 [ms] | p99 [ms] | "
-              "p50 / p99 vs the smallest map |")
-        print("|---|---|---|---|---|---|")
+              "p50 / p99 vs the smallest map | whole step p50 / p99 [ms] | whole step p50 vs "
+              "the smallest map |")
+        print("|---|---|---|---|---|---|---|---|")
         rows = map_size_table()
         first, memory = {}, {}
         for row in rows:
             if row[1] == "bytes per landmark":
                 memory[row[0]] = row[2]
                 continue
-            name, size, n_map, seen, p50, p99 = row
-            base = first.setdefault(name, (p50, p99))
+            name, size, n_map, seen, p50, p99, s50, s99 = row
+            base = first.setdefault(name, (p50, p99, s50))
             print(f"| {name} | {n_map} | {seen:.1f} | {p50:.2f} | {p99:.2f} | "
-                  f"{p50 / base[0]:.2f}x / {p99 / base[1]:.2f}x |")
+                  f"{p50 / base[0]:.2f}x / {p99 / base[1]:.2f}x | {s50:.2f} / {s99:.2f} | "
+                  f"{s50 / base[2]:.2f}x |", flush=True)
+        print("\n(p50 / p99: the estimator's own time, TickEstimate.timing['total']; whole "
+              "step: the tick through the TickAssembler, with BcdMhe's fault guard.)")
         print()
         for name, b in memory.items():
             print(f"{name}: estimator memory per mapped landmark {b:.0f} bytes (tracemalloc)")

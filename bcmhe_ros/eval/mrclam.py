@@ -35,8 +35,9 @@ estimator holds them). It draws one figure per robot
 (``<out>/mrclam_r<r>.png``: true, estimated and dead-reckoned trajectories, true and
 estimated landmarks), keeps each robot's row in ``<out>/mrclam_r<r>.json`` as it finishes,
 and prints the table (also ``<out>/mrclam_table.md``). With ``--isam2`` it also runs GTSAM
-iSAM2 on the same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings,
-each landmark entering with the estimator's own initialisation prior) and prints its table. With
+iSAM2 on the same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings
+under a Huber kernel, each landmark entering with the estimator's own initialisation prior)
+and prints its table, with the ANEES of iSAM2's own pose covariance. With
 ``--calibrate-each`` each robot's r_vis, q_odo and range noise come from ``calibrate`` on its
 own bag (its ground truth: calibration only, as a user calibrates their robot) instead of the
 params file.

@@ -144,3 +144,35 @@ def test_burst_frame_is_capped(scenario):
     assert counters['points_over_cap'] == y.ids.size + extra - 50
     assert out[BAD_TICK].seen_ids.size == 50
     assert np.array_equal(out[BAD_TICK].seen_ids[:y.ids.size], y.ids)   # the first ones kept
+
+
+def test_the_guard_saves_only_the_rows_algorithm1_can_change():
+    """``paper``: the snapshot before a tick holds the map rows of the window and the frame
+    (Algorithm1.changed_rows), not the whole map, and the scratch index is not copied; a
+    restore after poisoning those rows gives them back exactly."""
+    from bcmhe_ros.core.guard import restore, snapshot
+    cfg = load_scenario('circle', {'duration': 3.0})
+    settings = settings_for_scenario(cfg, 'paper')
+    ticks = Simulator(cfg).run()
+    with BcdMhe(settings) as est:
+        y = ticks[0].bearings
+        extra = 10 ** 6 + np.arange(2000)             # a big map: landmarks never seen again
+        ang = np.linspace(-np.pi, np.pi, extra.size, endpoint=False)
+        est.start(y.stamp_ns, np.concatenate([y.ids, extra]),
+                  np.concatenate([y.bearings, np.stack([np.cos(ang), np.sin(ang)], 1)]))
+        for t in ticks[1:25]:
+            est.step(t.bearings.stamp_ns, np.stack([w.omega for w in t.odometry]),
+                     t.inertial.delta, t.bearings.ids, t.bearings.bearings)
+        engine, t = est.engine, ticks[25]
+        snap = snapshot(engine, t.bearings.ids)
+        _kind, state = snap
+        saved_rows = state['map'][1][1]
+        window_rows = np.unique(np.concatenate([r.seen for r in engine.window]))
+        assert len(engine.map) > 2000 and saved_rows.size < 200
+        assert np.array_equal(saved_rows, np.union1d(
+            window_rows, engine.map.known_rows(t.bearings.ids)))
+        assert '_where' not in state
+        before = engine.map.means[saved_rows].copy()
+        engine.map.means[saved_rows] = np.nan
+        restore(engine, snap)
+        assert np.array_equal(engine.map.means[saved_rows], before)

@@ -1,5 +1,6 @@
 """Subproblem solvers and the arrival cost against independent computations."""
 import numpy as np
+import pytest
 from scipy.optimize import least_squares
 
 from bcmhe_ros.core.arrival_cost import ArrivalCost
@@ -106,38 +107,86 @@ def test_state_subproblem_reaches_the_scipy_optimum():
     np.testing.assert_allclose(Z, ref, atol=1e-8)
 
 
-def test_arrival_cost_state_correction_equals_paper_gain_form():
+def test_state_subproblem_chunks_are_bit_identical_over_workers_and_match_casadi():
+    """A window of 11 states with 700 bearings each (a big chunk and a small one per state:
+    over the workers) and one with none: 1, 2 and 3 workers give the same zeta* bit for bit; CasADi's own evaluation
+    of the same chunk function (no compiler) agrees to rounding."""
+    from bcmhe_ros.core import state_subproblem as ss
+    rng = np.random.default_rng(8)
+    W, M = 11, 700
+    truth = np.cumsum(np.vstack([[0, 0, 0.2], rng.normal([0.05, 0.01, 0.02], 0.01, (W - 1, 3))]), axis=0)
+    U = np.diff(truth, axis=0) + rng.normal(0, 0.003, (W - 1, 3))
+    frames = []
+    for l in range(W):
+        m = 0 if l == 4 else M
+        L = truth[l, :2] + rng.uniform(-3, 3, (m, 2))
+        y = np.array([np_bearing(truth[l], lm) for lm in L]).reshape(m, 2) + rng.normal(0, 0.03, (m, 2))
+        frames.append((L, y, np.zeros((m, 2, 2))))
+    assert M >= ss.BIG_MIN and W - 1 >= ss.PARALLEL_MIN_BIG
+    Z0 = truth + rng.normal(0, 0.02, truth.shape)
+    args = (Z0, truth[0], np.eye(3) * 1e-4, U, frames)
+    out = {}
+    for key in ((True, 1), (True, 2), (True, 3), (False, 1)):
+        stage = StateStage(3, np.eye(3) * 1e-5, np.eye(2) * 1e-3, compile_functions=key[0],
+                           workers=key[1])
+        out[key] = stage.solve(*args)
+        stage.close()
+    for key in ((True, 2), (True, 3)):
+        assert np.array_equal(out[key][0], out[True, 1][0]) and out[key][1] == out[True, 1][1]
+    np.testing.assert_allclose(out[False, 1][0], out[True, 1][0], rtol=0, atol=1e-12)
+    assert np.abs(out[True, 1][0] - truth).max() < 0.01      # and it solved the window
+
+
+# n = 6: one padded chunk; 700: two chunks of 512, the last one padded (with 2 workers and
+# PARALLEL_MIN_CHUNKS lowered to 2: over the workers). compile False: CasADi's own evaluation
+# of the same functions.
+ARRIVAL_CASES = [(6, True, 1), (700, True, 2), (700, False, 1)]
+
+
+@pytest.fixture(autouse=True)
+def _arrival_cost_in_parallel_from_two_chunks(monkeypatch):
+    from bcmhe_ros.core import arrival_cost
+    monkeypatch.setattr(arrival_cost, "PARALLEL_MIN_CHUNKS", 2)
+
+
+@pytest.mark.parametrize("n, compiled, workers", ARRIVAL_CASES)
+def test_arrival_cost_state_correction_equals_paper_gain_form(n, compiled, workers):
     """Information form == Pi+ - K_z H_z Pi+ with K_z = Pi+ H^T (H Pi+ H^T + R + H_l Pi_ll H_l^T)^-1."""
     rng = np.random.default_rng(2)
-    ac = ArrivalCost(MODELS, np.eye(2) * 1e-3, np.eye(2) * 0.009)
+    ac = ArrivalCost(MODELS, np.eye(2) * 1e-3, np.eye(2) * 0.009, compiled, workers)
     z = np.array([0.3, 0.1, 0.4])
     A = rng.normal(size=(3, 3))
     P_plus = A @ A.T * 1e-3 + np.eye(3) * 1e-4
-    L = z[:2] + rng.uniform(-2, 2, (6, 2))
-    B = rng.normal(size=(6, 2, 2))
+    L = z[:2] + rng.uniform(-2, 2, (n, 2))
+    B = rng.normal(size=(n, 2, 2))
     P_ll = B @ np.swapaxes(B, 1, 2) * 1e-2 + np.eye(2) * 1e-3
     got = ac.correct_state(z, P_plus, L, P_ll)
+    ac.close()
     _, Hz, Hl = MODELS.h_jac_batch(z, L)
-    H = Hz.reshape(12, 3)
-    Rb = np.zeros((12, 12))
-    for j in range(6):
+    H = Hz.reshape(2 * n, 3)
+    Rb = np.zeros((2 * n, 2 * n))
+    for j in range(n):
         Rb[2 * j:2 * j + 2, 2 * j:2 * j + 2] = 1e-3 * np.eye(2) + Hl[j] @ P_ll[j] @ Hl[j].T
     K = P_plus @ H.T @ np.linalg.inv(H @ P_plus @ H.T + Rb)
-    np.testing.assert_allclose(got, P_plus - K @ H @ P_plus, rtol=1e-9, atol=1e-15)
+    # atol: the reference inverts a 2n x 2n matrix (1400 x 1400: 4e-15 of rounding)
+    np.testing.assert_allclose(got, P_plus - K @ H @ P_plus, rtol=1e-9,
+                               atol=1e-10 * np.abs(P_plus).max())
 
 
-def test_arrival_cost_landmark_correction_equals_paper_gain_form():
+@pytest.mark.parametrize("n, compiled, workers", ARRIVAL_CASES)
+def test_arrival_cost_landmark_correction_equals_paper_gain_form(n, compiled, workers):
     """Joseph form == Pi_jj - K_j H_j Pi_jj with the paper's (typo-resolved) S_j."""
     rng = np.random.default_rng(4)
     R = np.eye(2) * 1e-3
-    ac = ArrivalCost(MODELS, R, np.eye(2) * 0.009)
+    ac = ArrivalCost(MODELS, R, np.eye(2) * 0.009, compiled, workers)
     z = np.array([0.0, 0.2, -0.3])
     P_plus = np.diag([1e-3, 2e-3, 1e-3])
-    L = z[:2] + rng.uniform(-2, 2, (5, 2))
-    P_ll = np.stack([np.diag(rng.uniform(0.01, 0.5, 2)) for _ in range(5)])
+    L = z[:2] + rng.uniform(-2, 2, (n, 2))
+    P_ll = np.stack([np.diag(rng.uniform(0.01, 0.5, 2)) for _ in range(n)])
     got = ac.correct_landmarks(z, P_plus, L, P_ll)
+    ac.close()
     _, Hz, Hl = MODELS.h_jac_batch(z, L)
-    for j in range(5):
+    for j in range(n):
         S = Hl[j] @ P_ll[j] @ Hl[j].T + R + Hz[j] @ P_plus @ Hz[j].T
         K = P_ll[j] @ Hl[j].T @ np.linalg.inv(S)
         np.testing.assert_allclose(got[j], P_ll[j] - K @ Hl[j] @ P_ll[j], rtol=1e-9, atol=1e-15)

@@ -181,6 +181,35 @@ def test_dense_run_is_bit_identical_for_1_2_3_workers():
             assert all(np.array_equal(u, v) for u, v in zip(x, y))
 
 
+@pytest.mark.parametrize("profile_name", ["paper", "consistent"])
+def test_algorithm1_dense_run_is_bit_identical_for_1_2_3_workers(profile_name, monkeypatch):
+    """Algorithm 1 with ~1100 landmarks seen per tick: the landmark subproblems, the state
+    subproblem's bearing chunks (~12,000 window bearings) and the arrival cost's corrections
+    (from 2 chunks here; by default from 8, where it starts to pay) all run over the workers;
+    every estimate equal bit for bit whatever their number (``consistent`` adds the
+    landmark-inflated bearing weights)."""
+    from bcmhe_ros.core import arrival_cost, state_subproblem
+    monkeypatch.setattr(arrival_cost, "PARALLEL_MIN_CHUNKS", 2)
+    cfg = load_scenario(resolve_scenario("dense"),
+                        overrides={"landmarks.count": 5800, "duration": 2.5})
+    ticks = Simulator(cfg, seed=2).run()
+    seen = np.mean([t.bearings.ids.size for t in ticks])
+    assert seen > arrival_cost.CHUNK * arrival_cost.PARALLEL_MIN_CHUNKS
+    assert seen > state_subproblem.BIG_MIN and 11 >= state_subproblem.PARALLEL_MIN_BIG
+    runs = []
+    for workers in (1, 2, 3):
+        runs.append([(e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances)
+                     for _, e in feed_ticks(ticks, settings_for_scenario(
+                         cfg, profile_name, workers=workers, max_frame_points=10 ** 6))])
+    assert len(runs[0]) == len(ticks)
+    for other in runs[1:]:
+        for x, y in zip(runs[0], other):
+            assert all(np.array_equal(u, v) for u, v in zip(x, y))
+    truth = np.array([t.truth.pose for t in ticks])
+    err = np.linalg.norm(np.array([r[0][:2] for r in runs[0]]) - truth[:, :2], axis=1)
+    assert err.max() < 0.05, err.max()                 # and the run is a real estimate
+
+
 def test_inflation_grows_with_the_window_landmarks_only_above_inflation_landmarks():
     """dense (~118 landmarks in the window): with inflation_landmarks above that count the
     run is bit-identical to a fixed conditional_inflation (0); with the default (40) the
