@@ -215,7 +215,9 @@ class EstimatorSettings:
         low=0.0)
     # -- execution --------------------------------------------------------------------------
     workers: int = setting(
-        1, "Threads that solve landmark subproblems; results are identical for any count.",
+        1, "Threads a tick's per-landmark and per-bearing work runs on (the landmark "
+        "subproblems or blocks; bcd: also the state subproblem's bearings and the arrival cost), "
+        "each stage from a measured size on; results are identical for any count.",
         low=1, strict=False)
     chunk_size: int = setting(
         256, "bcd: most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
