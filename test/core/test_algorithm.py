@@ -228,3 +228,19 @@ def test_odometry_increment_is_f_dis_from_the_latest_estimate():
         W = np.full((10, 2), [3.0, 2.5])
         np.testing.assert_array_equal(est.odometry_increment(W),
                                       est.models.f_dis_np(e.pose, W) - e.pose)
+
+
+def test_uncompiled_run_equals_the_compiled_one():
+    """``compile_functions: false`` (no C compiler): CasADi evaluates the same chunk functions
+    of the landmark and state subproblems and of the arrival cost; a 5-s run of ``paper``
+    gives the compiled run's poses and covariances to rounding."""
+    from bcmhe_ros.eval.feed import feed_ticks
+    cfg = load_scenario('circle', {'duration': 5.0})
+    ticks = Simulator(cfg, seed=1).run()
+    runs = [[(e.pose, e.pose_covariance) for _, e in feed_ticks(
+        ticks, settings_for_scenario(cfg, 'paper', compile_functions=flag))]
+        for flag in (True, False)]
+    assert len(runs[0]) == len(ticks) == len(runs[1])
+    for (p1, c1), (p2, c2) in zip(*runs):
+        np.testing.assert_allclose(p2, p1, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(c2, c1, rtol=1e-7, atol=1e-15)
