@@ -35,6 +35,7 @@ from .landmark_subproblem import LandmarkStage
 from .models import Models
 from .settings import EstimatorSettings
 from .state_subproblem import StateStage
+from .worker_pool import WorkerPool
 from .window import TickRecord, Window
 
 
@@ -56,12 +57,16 @@ class Algorithm1:
         self.settings = s = settings or EstimatorSettings()
         self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
-        self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo, s.compile_functions, s.workers)
+        # one pool of worker threads for every stage's per-landmark / per-bearing work
+        self._pool = WorkerPool(s.workers, "bcmhe_tick")
+        self.arrival = ArrivalCost(self.models, s.R_vis, s.Q_odo, s.compile_functions, s.workers,
+                                   self._pool)
         self.landmark_stage = LandmarkStage(s.landmark_iterations, s.max_landmark_step,
                                             s.chunk_size, s.workers, s.horizon + 1,
-                                            s.compile_functions)
+                                            s.compile_functions, self._pool)
         self.state_stage = StateStage(s.state_iterations, s.Q_in, s.R_vis, self.models,
-                                      s.state_bearing_weight, s.compile_functions, s.workers)
+                                      s.state_bearing_weight, s.compile_functions, s.workers,
+                                      self._pool)
         self._Rinv = np.linalg.inv(s.R_vis)
         self.window = Window(s.horizon)
         self.map = LandmarkMap()
@@ -158,6 +163,7 @@ class Algorithm1:
         self.landmark_stage.close()
         self.state_stage.close()
         self.arrival.close()
+        self._pool.close()
 
     def __enter__(self):
         return self

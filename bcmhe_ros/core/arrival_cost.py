@@ -74,7 +74,8 @@ class ArrivalCost:
     """The block-diagonal EKF covariance recursion (means come from the MHE, not the EKF)."""
 
     def __init__(self, models: Models, R_vis: np.ndarray, Q_odo: np.ndarray,
-                 compile_functions: bool = True, workers: int = 1):
+                 compile_functions: bool = True, workers: int = 1,
+                 pool: "WorkerPool | None" = None):
         self.models = models
         self.R_vis = np.asarray(R_vis, float)
         self.Q_odo = np.asarray(Q_odo, float)
@@ -86,10 +87,12 @@ class ArrivalCost:
             compile_functions)
         self._native = isinstance(self._landmark, NativeFunction)
         self.workers = int(workers)
-        self._pool = WorkerPool(self.workers, "bcmhe_arrival")
+        self._own_pool = pool is None           # a shared pool is closed by its owner
+        self._pool = WorkerPool(self.workers, "bcmhe_arrival") if pool is None else pool
 
     def close(self):
-        self._pool.close()
+        if self._own_pool:
+            self._pool.close()
 
     def _chunks(self, f, shared, rows_in, outs):
         """Evaluate f chunk by chunk: shared inputs (C-contiguous, column-major layout),

@@ -118,7 +118,8 @@ class LandmarkStage:
     """
 
     def __init__(self, iterations: int, max_step: float, chunk: int, workers: int,
-                 window: int, compile_functions: bool = True):
+                 window: int, compile_functions: bool = True,
+                 pool: "WorkerPool | None" = None):
         self.iterations, self.max_step = int(iterations), float(max_step)
         self.sizes = tuple(n for n in CHUNK_SIZES if n <= max(int(chunk), CHUNK_SIZES[0]))
         self.workers, self.window = int(workers), int(window)
@@ -127,7 +128,8 @@ class LandmarkStage:
         # compiled function, called through ctypes so worker threads run in parallel.
         maps = [single.map(f"landmark_chunk_{n}", "serial", n, [3, 6], []) for n in self.sizes]
         self._mapped = dict(zip(self.sizes, NativeFunction.many(maps, compile_functions)))
-        self._pool = WorkerPool(self.workers, "bcmhe_landmark")
+        self._own_pool = pool is None           # a shared pool is closed by its owner
+        self._pool = WorkerPool(self.workers, "bcmhe_landmark") if pool is None else pool
 
     def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
         """Solve L independent landmark subproblems over a window of W <= N+1 states.
@@ -177,4 +179,5 @@ class LandmarkStage:
         return result
 
     def close(self):
-        self._pool.close()
+        if self._own_pool:
+            self._pool.close()

@@ -89,7 +89,7 @@ class StateStage:
 
     def __init__(self, iterations: int, Q_in: np.ndarray, R_vis: np.ndarray, models=None,
                  bearing_weight: str = "paper", compile_functions: bool = True,
-                 workers: int = 1):
+                 workers: int = 1, pool: "WorkerPool | None" = None):
         self.iterations = int(iterations)
         self.R_vis = np.asarray(R_vis, float)
         self.S_in = sqrt_information(Q_in)
@@ -104,11 +104,13 @@ class StateStage:
              for n in (CHUNK, BIG_CHUNK)], compile_functions)))
         self._native = isinstance(self._chunk[CHUNK], NativeFunction)
         self.workers = int(workers)
-        self._pool = WorkerPool(self.workers, "bcmhe_state")
+        self._own_pool = pool is None           # a shared pool is closed by its owner
+        self._pool = WorkerPool(self.workers, "bcmhe_state") if pool is None else pool
         self._inertial_H = {}
 
     def close(self):
-        self._pool.close()
+        if self._own_pool:
+            self._pool.close()
 
     def _weights(self, Zb, Lb, P_ll):
         """(n,2,2) square-root weights of the window's bearings."""

@@ -278,6 +278,9 @@ def main(argv=None):
                         help="landmarks seen per tick for --dense")
     parser.add_argument("--duration", type=float, default=6.0,
                         help="simulated seconds per --dense run")
+    parser.add_argument("--rounds", type=int, default=4,
+                        help="--dense: interleaved rounds (1, 2, 1, 2, ... workers); each tick "
+                             "is timed at its best over them (the VM's speed drifts)")
     parser.add_argument("--map-size", action="store_true",
                         help="per-tick cost with 1,000 and 10,000 landmarks in the map")
     args = parser.parse_args(argv)
@@ -299,12 +302,13 @@ def main(argv=None):
             if name not in args.dense_profiles:
                 continue
             print(f"\n## Whole tick, {title}, dense map, {args.duration:g} s runs (ticks "
-                  f"after the window filled; each tick's best of 2 interleaved runs; stages are "
-                  f"medians [ms])\n")
+                  f"after the window filled; each tick's best of {args.rounds} interleaved "
+                  f"rounds; stages are medians [ms])\n")
             print(f"| seen per tick | workers | p50 [ms] | p99 [ms] | {header} | "
                   "speed-up (p50) | bit-identical |")
             print("|---|---|---|---|---|---|---|---|---|---|")
             for n_seen, out, identical in dense_tick_table(args.seen, args.duration,
+                                                           repeats=args.rounds,
                                                            profile_name=name, horizon=horizon,
                                                            stages=stages):
                 p1 = np.percentile(out[1]["total"], 50)
