@@ -17,7 +17,7 @@ default profile and ``paper``, and the estimator's memory per mapped landmark.
 
     python -m bcmhe_ros.eval.benchmark [--scenario circle] [--landmarks 1000] [--repeats 30]
     python -m bcmhe_ros.eval.benchmark --dense [--seen 100 300 1000 3000] [--duration 6]
-                                       [--dense-profiles anchored paper]
+                                       [--dense-profiles anchored paper] [--rounds 4]
     python -m bcmhe_ros.eval.benchmark --map-size
 """
 from __future__ import annotations
