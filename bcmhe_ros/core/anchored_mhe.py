@@ -61,6 +61,13 @@ STEP_HALVINGS = 3
 """A Gauss-Newton step that raises the window cost is halved up to this many times."""
 
 
+def _sandwich_sum(A, C, B):
+    """sum_l A_l^T C_l B_l for (L, 2, n) A, (L, 2, 2) C, (L, 2, m) B: one GEMM over the stacked
+    rows (a three-operand einsum loops in C over every index: 0.65 ms against 0.10 ms at
+    L = 1000)."""
+    return A.reshape(-1, A.shape[2]).T @ (C @ B).reshape(-1, B.shape[2])
+
+
 def _sym(P):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
@@ -357,8 +364,7 @@ class AnchoredMhe:
         # the prior of an attached landmark ties zeta_0 and f together: their Hessian block
         # sum_j G_j^T C_j^-1 B_j is added outside the landmark blocks
         Ci = np.swapaxes(SC, 1, 2) @ SC
-        cross = [(0, slot_f, np.einsum("lai,lab,lbj->ij", G[attached], Ci[attached],
-                                       B[attached]))] if factor else []
+        cross = [(0, slot_f, _sandwich_sum(G[attached], Ci[attached], B[attached]))] if factor else []
         return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, p0=p0, cross=cross,
                     attached=attached, Ci=Ci,
                     drift=drift, F=Fw, B=B, factors=[slot_f] if factor else [],
@@ -527,8 +533,7 @@ class AnchoredMhe:
         if p["cross"]:
             att = p["attached"]
             i, j, _ = p["cross"][0]
-            p["cross"] = [(i, j, np.einsum("lai,lab,lbj->ij", p["G"][att], p["Ci"][att],
-                                           p["B"][att]))]
+            p["cross"] = [(i, j, _sandwich_sum(p["G"][att], p["Ci"][att], p["B"][att]))]
         self.priors_gated += int(heavy.sum())
 
     def _cross(self, p, Z, L):
@@ -553,7 +558,7 @@ class AnchoredMhe:
         Gr[:, 0, 0] = Gr[:, 1, 1] = 1.0
         Gr[:, 0, 2], Gr[:, 1, 2] = -rel0[:, 1], rel0[:, 0]
         Ja += p["G"][att] - Gr
-        return [(i, j, np.einsum("lai,lab,lbj->ij", Ja, p["Ci"][att], p["B"][att]))]
+        return [(i, j, _sandwich_sum(Ja, p["Ci"][att], p["B"][att]))]
 
     @staticmethod
     def _step(lin):
