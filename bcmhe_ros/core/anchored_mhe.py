@@ -42,7 +42,7 @@ from typing import Optional
 import numpy as np
 import scipy.linalg
 
-from .batched import left2, outer2, right
+from .batched import inv2, left2, outer2, right, sqrtm_psd2, sym_positive_part2
 from .conditional_prior import Attachments, cross_covariance
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
@@ -656,15 +656,13 @@ class AnchoredMhe:
 def _information_floor(C, I0):
     """C with its information raised, direction by direction, to at least I0: the inverse of
     C^-1 + pos(I0 - C^-1), pos the positive part of a symmetric matrix (stacks (n,2,2))."""
-    Ic = np.linalg.inv(C)
-    w, V = np.linalg.eigh(_sym(I0 - Ic))
-    bind = w[:, -1] > 0.0                    # elsewhere C stands, bit for bit
+    Ic = inv2(C)
+    pos, top = sym_positive_part2(_sym(I0 - Ic))   # closed forms (``core.batched``)
+    bind = top > 0.0                         # elsewhere C stands, bit for bit
     if not np.any(bind):
         return C
     out = C.copy()
-    Vb = V[bind]
-    pos = (Vb * np.maximum(w[bind], 0.0)[:, None, :]) @ np.swapaxes(Vb, 1, 2)
-    out[bind] = _sym(np.linalg.inv(_sym(Ic[bind] + pos)))
+    out[bind] = _sym(inv2(_sym(Ic[bind] + pos[bind])))
     return out
 
 
@@ -682,8 +680,7 @@ def _loading_scale(C, B, I0, tol: float = 1e-9):
     gamma = np.ones(C.shape[0])
     if C.shape[0] == 0:
         return gamma
-    w, V = np.linalg.eigh(_sym(I0))
-    Wh = (V * np.sqrt(np.maximum(w, 0.0))[:, None, :]) @ np.swapaxes(V, 1, 2)   # I0^1/2
+    Wh = sqrtm_psd2(_sym(I0))                            # I0^1/2
     c = _sym(Wh @ C @ Wh)
     k = _sym(Wh @ (B @ np.swapaxes(B, 1, 2)) @ Wh)
     E = (1.0 + tol) * np.eye(2) - c - k                  # at t = 1

@@ -41,3 +41,37 @@ def right(X: np.ndarray, P: np.ndarray) -> np.ndarray:
     """X_l P for X (L, r, n) and one matrix P (n, k): a single GEMM, (L, r, k)."""
     L, r, n = X.shape
     return (np.ascontiguousarray(X).reshape(L * r, n) @ P).reshape(L, r, P.shape[1])
+
+
+def sym_positive_part2(M: np.ndarray) -> tuple:
+    """For a stack (L, 2, 2) of symmetric matrices: their positive parts V max(w, 0) V^T and
+    their largest eigenvalues (L,), in closed form (w = m +- r, m = tr / 2,
+    r = hypot((a - d) / 2, b); with one eigenvalue of each sign the part is
+    l1 (M - l2 I) / (l1 - l2), l1 times the projector onto its eigenvector)."""
+    a, b, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    m = 0.5 * (a + d)
+    r = np.hypot(0.5 * (a - d), b)
+    l1, l2 = m + r, m - r
+    out = np.zeros_like(M)
+    both = l2 >= 0.0
+    out[both] = M[both]
+    one = (l1 > 0.0) & ~both
+    if np.any(one):
+        P = M[one].copy()
+        P[:, 0, 0] -= l2[one]
+        P[:, 1, 1] -= l2[one]
+        out[one] = P * (l1[one] / (l1[one] - l2[one]))[:, None, None]
+    return out, l1
+
+
+def sqrtm_psd2(M: np.ndarray) -> np.ndarray:
+    """Square roots of a stack (L, 2, 2) of symmetric positive semidefinite matrices, in closed
+    form: (M + s I) / t with s = sqrt(det M), t = sqrt(tr M + 2 s) (0 for M = 0)."""
+    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
+    s = np.sqrt(np.maximum(det, 0.0))
+    t = np.sqrt(np.maximum(M[:, 0, 0] + M[:, 1, 1] + 2.0 * s, 0.0))
+    out = M.copy()
+    out[:, 0, 0] += s
+    out[:, 1, 1] += s
+    safe = np.where(t > 0.0, t, 1.0)
+    return out / safe[:, None, None] * (t > 0.0)[:, None, None]

@@ -2,7 +2,7 @@
 how a stack is split (what makes the parallel landmark work bit-identical)."""
 import numpy as np
 
-from bcmhe_ros.core.batched import inv2, left2, outer2, right
+from bcmhe_ros.core.batched import inv2, left2, outer2, right, sqrtm_psd2, sym_positive_part2
 
 RNG = np.random.default_rng(11)
 
@@ -30,3 +30,29 @@ def test_rows_do_not_depend_on_the_split():
                                       outer2(Y[:cut], Y[:cut])),
                               (inv2(H[cut:]), left2(X[cut:], Y[cut:]), outer2(Y[cut:], Y[cut:]))):
             assert np.array_equal(full, np.concatenate([a, b]))
+
+
+def test_positive_part_and_square_root_equal_the_eigendecomposition():
+    """The closed forms against LAPACK's eigh on stacks with every sign pattern of the
+    eigenvalues (both positive, one of each, both negative, a zero one) and rank-one and zero
+    semidefinite matrices."""
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(600, 2, 2))
+    M = A + np.swapaxes(A, 1, 2)
+    M[:100] = A[:100] @ np.swapaxes(A[:100], 1, 2)             # positive semidefinite
+    M[100:200] = -M[:100]                                      # negative
+    M[200:210] = np.diag([1.0, 0.0]) * rng.uniform(-1, 1, (10, 1, 1))   # a zero eigenvalue
+    w, V = np.linalg.eigh(M)
+    pos, top = sym_positive_part2(M)
+    np.testing.assert_allclose(pos, (V * np.maximum(w, 0)[:, None, :]) @ np.swapaxes(V, 1, 2),
+                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(top, w[:, -1], rtol=0, atol=1e-13)
+    assert np.array_equal(pos[:100], M[:100]) and not np.any(pos[100:200])
+    P = A @ np.swapaxes(A, 1, 2)
+    P[:10, 1, :] = P[:10, :, 1] = 0.0                          # rank one
+    P[10] = 0.0
+    w, V = np.linalg.eigh(P)
+    ref = (V * np.sqrt(np.maximum(w, 0))[:, None, :]) @ np.swapaxes(V, 1, 2)
+    S = sqrtm_psd2(P)
+    np.testing.assert_allclose(S, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(S @ S, P, rtol=0, atol=1e-12)
