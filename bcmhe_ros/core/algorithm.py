@@ -82,8 +82,7 @@ class Algorithm1:
         """The map rows a tick with the frame ``ids`` can change, for the fault guard (rows it
         appends are dropped on a restore): the landmarks seen now and in the window (a tick
         writes only those seen now; the window's are saved as a margin)."""
-        rows = [r.seen for r in self.window] + [self.map.known_rows(ids)]
-        return np.unique(np.concatenate(rows))
+        return self.map.union([r.seen for r in self.window] + [self.map.known_rows(ids)])
 
     # -- public -------------------------------------------------------------------------------
     @property
@@ -136,6 +135,7 @@ class Algorithm1:
             raise ValueError("wheel_speeds contain non-finite values")
         prev = self.window[-1]
         t0 = time.perf_counter()
+        self._pool.wake()                 # threads spinning by the first parallel stage
         z_plus, P_plus = self.arrival.predict(prev.z_hat, prev.P_zz, W)
         k = self.k + 1
         ids, Y = self._checked_frame(ids, bearings)
@@ -288,11 +288,14 @@ class Algorithm1:
     def _state_frame(self, rows, bearings, k):
         """(l_hat, y, Pi_jj) of the bearings of one window tick that enter (P_k,z): those of
         landmarks tracked for at least ``state_landmark_min_age`` ticks (a parallax gate)."""
-        age = self.settings.state_landmark_min_age
-        if age:
-            keep = self.map.born[rows] <= k - age
+        s = self.settings
+        if s.state_landmark_min_age:
+            keep = self.map.born[rows] <= k - s.state_landmark_min_age
             rows, bearings = rows[keep], bearings[keep]
-        return self.map.means[rows], bearings, self.map.covariances[rows]
+        # Pi_jj weighs the bearings only with 'landmark_inflated' (StateStage._weights)
+        covs = self.map.covariances[rows] if s.state_bearing_weight == "landmark_inflated" \
+            else None
+        return self.map.means[rows], bearings, covs
 
     def _window_state(self, record: TickRecord) -> np.ndarray:
         if self.settings.window_states == "smoothed":

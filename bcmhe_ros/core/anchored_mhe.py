@@ -175,6 +175,7 @@ class AnchoredMhe:
         if u is None and "inertial" in self.links and "wheels" not in self.links:
             raise ValueError("motion_links 'inertial' needs the inertial increment")
         t0 = time.perf_counter()
+        self.blocks.wake()                # threads spinning by the first parallel block
         ids, Y = _checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         prev = self.window[-1].z

@@ -30,12 +30,12 @@ from .models import Models, bearing
 from .worker_pool import WorkerPool
 
 CHUNK = 512
-"""Landmarks per compiled call (fixed: the reduction order must not depend on the workers;
-large: a call must do enough work, ~0.15 ms, to pay for the GIL hand-over around it)."""
-PARALLEL_MIN_CHUNKS = 8
-"""Below this many chunks (4,096 landmarks seen) one thread does them all: measured with 2
-workers (``benchmark --dense``, ``paper``), the stage took 0.26 -> 0.33 ms at 1,000 seen and
-0.63 -> 0.62 ms at 3,000, the hand-over costing what the second thread saves."""
+"""Landmarks per compiled call (fixed: the reduction order must not depend on the workers)."""
+PARALLEL_MIN_CHUNKS = 2
+"""Below this many chunks one thread does them all. With the pool threads running their
+chunks in C (``WorkerPool.run_jobs``), both corrections of 1,000 landmarks (2 chunks) took
+0.295 ms on one worker and 0.254 ms on two, 3,000: 0.493 / 0.361 ms (300 calls each). With
+the Python hand-off before, 2 workers were slower at 1,000 seen (0.26 -> 0.33 ms)."""
 
 
 def _sym(P):
@@ -106,20 +106,17 @@ class ArrivalCost:
                     step = o.shape[0] // n_chunks
                     o[c * step:(c + 1) * step] = v.ravel(order="F").reshape(o[:step].shape)
             return
-        sh = [x.ctypes.data for x in shared]
-        base = [(x.ctypes.data, x.strides[0] * CHUNK) for x in rows_in]
-        obase = [(o.ctypes.data, o.strides[0] * (o.shape[0] // n_chunks)) for o in outs]
-
-        def run(share):
-            for c in share:
-                f.call_addresses(sh + [b + c * w for b, w in base],
-                                 [b + c * w for b, w in obase])
-
+        c = np.arange(n_chunks, dtype=np.int64)
+        # per chunk, the addresses of its inputs and outputs (shared inputs: the same)
+        ins = np.stack([np.full(n_chunks, x.ctypes.data, np.int64) for x in shared]
+                       + [x.ctypes.data + x.strides[0] * CHUNK * c for x in rows_in], 1)
+        outs = np.stack([o.ctypes.data + o.strides[0] * (o.shape[0] // n_chunks) * c
+                         for o in outs], 1)
         if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
-            run(range(n_chunks))
+            f.call_many(ins, outs)
         else:
             step = -(-n_chunks // self.workers)
-            self._pool.run(run, [range(a, min(a + step, n_chunks))
+            self._pool.run_jobs([[(f, ins[a:a + step], outs[a:a + step])]
                                  for a in range(0, n_chunks, step)])
 
     @staticmethod

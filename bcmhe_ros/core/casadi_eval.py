@@ -13,6 +13,9 @@ import threading
 import casadi as ca
 import numpy as np
 
+from . import gil_free
+from .c_compiler import CC_FLAGS, c_compiler, cache_dir, cached_build  # noqa: F401 (re-exported)
+
 
 def _require_dense(function: ca.Function) -> None:
     """Our fast paths move plain column-major arrays: every input and output must be dense."""
@@ -79,19 +82,6 @@ class BufferedFunction:
 
 
 # --- compiled functions -----------------------------------------------------------------------
-CC_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
-"""Flags of the C compiler. -ffp-contract=off: no fused multiply-add, so the compiled code
-rounds like the CasADi virtual machine and does not depend on the CPU's FMA support."""
-
-
-def cache_dir() -> str:
-    """Where compiled functions are kept: $BCMHE_CACHE_DIR, else ~/.cache/bcmhe_ros."""
-    import os
-
-    return os.environ.get("BCMHE_CACHE_DIR") or os.path.join(
-        os.path.expanduser("~"), ".cache", "bcmhe_ros")
-
-
 def compile_shared_object(function):
     """Path of a shared object holding `function` (or a list of functions, compiled together:
     code they share, such as the solver inside maps of several sizes, is generated once), or
@@ -102,34 +92,23 @@ def compile_shared_object(function):
     """
     import hashlib
     import os
-    import shutil
-    import subprocess
-    import tempfile
 
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    cc = c_compiler()
     if not cc:
         return None
     functions = list(function) if isinstance(function, (list, tuple)) else [function]
     key = hashlib.sha256(("".join(f.serialize() for f in functions) + ca.__version__
                           + " ".join(CC_FLAGS) + cc).encode()).hexdigest()[:20]
     name = functions[0].name()
-    directory = cache_dir()
-    so = os.path.join(directory, f"{name}_{key}.so")
-    if not os.path.exists(so):
-        try:
-            os.makedirs(directory, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=directory) as tmp:
-                cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-                for f in functions:
-                    cg.add(f)
-                cg.generate(tmp + os.sep)
-                out = os.path.join(tmp, f"{name}.so")
-                subprocess.run([cc, *CC_FLAGS, os.path.join(tmp, f"{name}.c"), "-o", out, "-lm"],
-                               check=True, capture_output=True, timeout=300)
-                os.replace(out, so)      # atomic: concurrent processes never see half a file
-        except (OSError, subprocess.SubprocessError):
-            return None
-    return so
+
+    def write(tmp):
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for f in functions:
+            cg.add(f)
+        cg.generate(tmp + os.sep)
+        return os.path.join(tmp, f"{name}.c")
+
+    return cached_build(name, key, write, cc)
 
 
 def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
@@ -182,11 +161,13 @@ class NativeFunction:
         self._sz_arg, self._sz_res, self._sz_iw, self._sz_w = (int(v.value) for v in sizes)
         self._eval = lib[name]
         self._eval.restype = ctypes.c_int
+        self._address = ctypes.cast(self._eval, ctypes.c_void_p).value
         self._ctypes, self._cint = ctypes, cint
         self._lib = lib
         self._n_in = [function.nnz_in(i) for i in range(function.n_in())]
         self._shapes_out = [function.size_out(i) for i in range(function.n_out())]
         self._local = threading.local()
+        self._slots: dict = {}                # pool thread -> its work arrays (``job``)
 
     def _slot(self):
         slot = getattr(self._local, "slot", None)
@@ -229,12 +210,7 @@ class NativeFunction:
         if code != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
 
-    def call_addresses(self, in_addresses, out_addresses):
-        """Evaluate on raw addresses (ints) of buffers laid out as ``call_into`` requires.
-
-        No checks: for loops over row slices of arrays the caller allocated and checked once
-        (``core.window_landmarks``), where ``call_into``'s checks and ctypes casts cost more
-        than the evaluation itself."""
+    def _raw(self):
         raw = getattr(self._local, "raw", None)
         if raw is None:
             ct = self._ctypes
@@ -242,12 +218,59 @@ class NativeFunction:
                                      (ct.c_void_p * max(self._sz_res, 1))(),
                                      (self._cint * max(self._sz_iw, 1))(),
                                      (ct.c_double * max(self._sz_w, 1))())
-        arg, res, iw, w = raw
+        return raw
+
+    def call_addresses(self, in_addresses, out_addresses):
+        """Evaluate on raw addresses (ints) of buffers laid out as ``call_into`` requires.
+
+        No checks: for loops over row slices of arrays the caller allocated and checked once
+        (``core.window_landmarks``), where ``call_into``'s checks and ctypes casts cost more
+        than the evaluation itself."""
+        arg, res, iw, w = self._raw()
         arg[:len(in_addresses)] = in_addresses
         res[:len(out_addresses)] = out_addresses
         code = self._eval(arg, res, iw, w, 0)
         if code != 0:
             raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
+
+    def call_many(self, in_table: np.ndarray, out_table: np.ndarray):
+        """Evaluate once per row of ``in_table`` (n, n_in) and ``out_table`` (n, n_out): int64
+        addresses of buffers laid out as ``call_into`` requires, unchecked like
+        ``call_addresses``; the rows in order, in one ctypes call (``bcmhe_call_many``), so the
+        GIL is released for all of them, not taken back between calls (``core.gil_free``).
+        Without the helper compiled, a loop of ``call_addresses``."""
+        many = gil_free.library()
+        n = in_table.shape[0]
+        if n == 0:
+            return
+        if many is None:
+            for ins, outs in zip(in_table.tolist(), out_table.tolist()):
+                self.call_addresses(ins, outs)
+            return
+        if (in_table.dtype != np.int64 or out_table.dtype != np.int64
+                or not (in_table.flags.c_contiguous and out_table.flags.c_contiguous)
+                or out_table.shape[0] != n):
+            raise ValueError(f"{self.function.name()}: call_many needs C-contiguous int64 "
+                             "address tables with one row per call")
+        arg, res, iw, w = self._raw()
+        code = many.call_many(self._address, n, in_table.shape[1], out_table.shape[1],
+                              in_table.ctypes.data, out_table.ctypes.data, arg, res, iw, w)
+        if code != 0:
+            raise RuntimeError(f"{self.function.name()}: evaluation failed (code {code})")
+
+    def job(self, in_table: np.ndarray, out_table: np.ndarray, slot: int) -> tuple:
+        """The words of a ``gil_free`` job that evaluates like ``call_many``, on work arrays
+        of its own for the pool thread ``slot`` (made on first use, by the caller)."""
+        arrays = self._slots.get(slot)
+        if arrays is None:
+            ct = self._ctypes
+            arrays = self._slots[slot] = ((ct.c_void_p * max(self._sz_arg, 1))(),
+                                          (ct.c_void_p * max(self._sz_res, 1))(),
+                                          (self._cint * max(self._sz_iw, 1))(),
+                                          (ct.c_double * max(self._sz_w, 1))())
+        return (self._address, in_table.shape[0], in_table.shape[1], out_table.shape[1],
+                in_table.ctypes.data, out_table.ctypes.data,
+                *(self._ctypes.addressof(a) for a in arrays))
 
     def __call__(self, *args):
         ins, outs, arg, res, iw, w = self._slot()

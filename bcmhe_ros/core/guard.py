@@ -63,7 +63,7 @@ def snapshot(engine, ids) -> tuple:
     if isinstance(engine, AnchoredMhe):
         window = list(engine.window)
         parts = [r.rows for r in window] + [engine.map.known_rows(ids)]
-        rows = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+        rows = engine.map.union(parts)
         return ('anchored', window, engine.map.snapshot(rows), engine.attachments.snapshot(rows),
                 dict(engine._warm), engine._last, engine.k)
     state = {}

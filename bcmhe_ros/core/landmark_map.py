@@ -70,17 +70,20 @@ class MapSnapshot:
         return self._arrays()[2]
 
     def gather(self, rows) -> tuple:
-        """(means (r,2), covariances (r,2,2)) of map rows ``rows``, O(len(rows))."""
+        """(means (r,2), covariances (r,2,2)) of map rows ``rows``, O(len(rows)): the chunks
+        holding them are joined (at most CHUNK rows each) and indexed once."""
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
-        means, covs = np.empty((rows.size, 2)), np.empty((rows.size, 2, 2))
         if self._full is not None:
             return self._full[1][rows], self._full[2][rows]
+        if rows.size == 0:
+            return np.empty((0, 2)), np.empty((0, 2, 2))
         c, r = np.divmod(rows, CHUNK)
-        for ci in np.unique(c).tolist():
-            sel = c == ci
-            _, m, P = self._chunks[ci]
-            means[sel], covs[sel] = m[r[sel]], P[r[sel]]
-        return means, covs
+        used, slot = np.unique(c, return_inverse=True)
+        used = used.tolist()          # sorted: only the map's last chunk can be short, and
+        at = slot * CHUNK + r         # it comes last, so every slot starts at slot * CHUNK
+        means = np.concatenate([self._chunks[i][1] for i in used])
+        covs = np.concatenate([self._chunks[i][2] for i in used])
+        return means[at], covs[at]
 
 
 def _frozen(*arrays):
@@ -104,6 +107,7 @@ class LandmarkMap:
         self._n = 0
         self._chunks: list = []               # the published chunks (MapSnapshot)
         self._dirty: set = set()              # chunks with rows changed since publishing
+        self._stamp = np.zeros(0, np.int64)   # scratch of ``union``: all -1 between calls
 
     def __len__(self) -> int:
         return self._n
@@ -221,6 +225,25 @@ class LandmarkMap:
         get = self._index.get
         return np.fromiter((i for i in (get(j) for j in np.asarray(ids).tolist())
                             if i is not None), dtype=np.int64)
+
+    def union(self, parts) -> np.ndarray:
+        """The distinct rows in ``parts`` (arrays of rows), sorted, as ``np.unique`` of their
+        concatenation gives them, but in O(total size): a scratch array the size of the map
+        marks each row's position, and only the distinct rows are sorted."""
+        cat = np.concatenate([np.asarray(p, dtype=np.int64).reshape(-1) for p in parts]) \
+            if len(parts) else np.zeros(0, np.int64)
+        if cat.size == 0:
+            return cat
+        if self._stamp.size < self._n:
+            self._stamp = np.full(self._ids.shape[0], -1, np.int64)
+        stamp, pos = self._stamp, np.arange(cat.size)
+        stamp[cat] = pos
+        try:
+            keep = cat[stamp[cat] == pos]      # one position per distinct row, whichever won
+        finally:
+            stamp[cat] = -1
+        keep.sort()
+        return keep
 
     def snapshot(self, rows: np.ndarray) -> tuple:
         """What a tick that updates only ``rows`` and appends new rows can change."""

@@ -6,10 +6,10 @@ is solved with a fixed number of Gauss-Newton iterations (Algorithm 1: "a fixed 
 iterations"), warm-started at the latest estimate. The iterations are unrolled into one
 CasADi SX function whose Jacobian dh/dl comes from CasADi's AD; it is mapped over a fixed
 batch of ``chunk`` landmarks. The work split is planned by ``plan_chunks`` (pure); the
-chunks are compiled C called through ctypes (``core.casadi_eval.NativeFunction``), which
-releases the GIL, so the shares of the ``WorkerPool`` really run in parallel. Every landmark is computed by
-the same scalar code whatever chunk it lands in, so results are bit-identical for any
-number of workers.
+inputs are laid out once, and each worker's chunks are compiled C run in one loop without
+the GIL (``WorkerPool.run_jobs``), so the shares really run in parallel. Every landmark is
+computed by the same scalar code whatever chunk it lands in, so results are bit-identical
+for any number of workers.
 """
 from __future__ import annotations
 
@@ -80,14 +80,16 @@ them). Each worker's share of a tick's landmarks is cut into chunks of the large
 rest goes to the smallest size that holds it (padded with trivial problems)."""
 
 
-PARALLEL_MIN = 256
+PARALLEL_MIN = 128
 """Below this many landmarks in a tick one thread does them all: handing work to the pool
-costs more than it saves (measured: 33 landmarks, 1.4 ms per tick alone, 2.5 ms split)."""
+costs more than it saves. Measured with the pool threads running their shares in C
+(``WorkerPool.run_jobs``), 300 solves of one synthetic tick, 1 / 2 workers: 64 landmarks
+0.128 / 0.127 ms, 128: 0.219 / 0.189, 192: 0.389 / 0.308, 256: 0.445 / 0.388 ms."""
 
 
 def plan_chunks(L: int, workers: int, sizes=CHUNK_SIZES, parallel_min: int = None):
     """How the landmark stage splits L landmark subproblems: one contiguous share per worker
-    (few, large tasks: the GIL is held only between calls; one share below ``parallel_min``),
+    (one share below ``parallel_min``),
     each cut into chunks of the largest compiled size, the rest of a share in the smallest
     size that holds it (padded).
 
@@ -151,32 +153,57 @@ class LandmarkStage:
         # chunk = (row in the padded arrays, padded size, first landmark, landmarks in it)
         groups, Lp = plan_chunks(L, self.workers, self.sizes)
         # Landmark-major C-order arrays: their memory is the column-major layout of the mapped
-        # inputs, so a chunk is a row slice handed to the compiled code without a copy. Each
-        # worker fills its own rows. Padding rows: a unit prior and no measurement (trivial).
-        P0 = np.empty((Lp, 2))
-        PM = np.empty((Lp, 2))
+        # inputs, so a chunk is a row slice handed to the compiled code without a copy.
+        # Padding rows: a unit prior and no measurement (trivial). Laid out here, before the
+        # workers start: their shares then run in C without the GIL.
+        P0 = np.zeros((Lp, 2))
+        PM = np.zeros((Lp, 2))
         PI = np.empty((Lp, 2, 2))
-        YY = np.empty((Lp, W, 2))
-        AA = np.empty((Lp, W))
+        PI[:] = np.eye(2)
+        YY = np.zeros((Lp, W, 2))
+        AA = np.zeros((Lp, W))
         Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)   # (W, 3): column-major 3xW
         Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
         out = np.empty((Lp, 2))
+        chunks = [c for group in groups for c in group]
+        for row, size, first, k in chunks:
+            a, e, f = row, row + k, first + k
+            P0[a:e], PM[a:e] = p0[first:f], prior_mean[first:f]
+            PI[a:e] = np.swapaxes(prior_info[first:f], 1, 2)       # column-major blocks
+            YY[a:e], AA[a:e] = Y[first:f], A[first:f]
+        if not isinstance(self._mapped[self.sizes[0]], NativeFunction):
+            for row, size, first, k in chunks:             # no compiler: CasADi's own call
+                b = slice(row, row + size)
+                self._mapped[size].call_into([P0[b], PM[b], PI[b], Zc, YY[b], AA[b], Rc],
+                                             [out[b]])
+        else:
+            self._pool.run_jobs([self._jobs(group, P0, PM, PI, Zc, YY, AA, Rc, out)
+                                 for group in groups])
         result = np.empty((L, 2))
-
-        def run(group):
-            for row, size, first, k in group:
-                a, b, e = row, row + size, row + k
-                P0[a:e], PM[a:e] = p0[first:first + k], prior_mean[first:first + k]
-                PI[a:e] = np.swapaxes(prior_info[first:first + k], 1, 2)   # column-major blocks
-                YY[a:e], AA[a:e] = Y[first:first + k], A[first:first + k]
-                P0[e:b] = PM[e:b] = YY[e:b] = AA[e:b] = 0.0
-                PI[e:b] = np.eye(2)
-                self._mapped[size].call_into([P0[a:b], PM[a:b], PI[a:b], Zc, YY[a:b], AA[a:b], Rc],
-                                             [out[a:b]])
-                result[first:first + k] = out[a:e]
-
-        self._pool.run(run, groups)
+        for row, size, first, k in chunks:
+            result[first:first + k] = out[row:row + k]
         return result
+
+    def _jobs(self, group, P0, PM, PI, Zc, YY, AA, Rc, out) -> list:
+        """The compiled calls of one share: its runs of chunks of one size, each run one job
+        (``WorkerPool.run_jobs``) with the input / output addresses of its chunks."""
+        rows = np.array([c[0] for c in group], dtype=np.int64)
+        sizes = [c[1] for c in group]
+        per_row = [(x.ctypes.data, x.strides[0]) for x in (P0, PM, PI)]
+        ins = np.stack([b + s * rows for b, s in per_row]
+                       + [np.full(rows.size, Zc.ctypes.data, np.int64)]
+                       + [b + s * rows for b, s in ((YY.ctypes.data, YY.strides[0]),
+                                                    (AA.ctypes.data, AA.strides[0]))]
+                       + [np.full(rows.size, Rc.ctypes.data, np.int64)], 1)
+        outs = (out.ctypes.data + out.strides[0] * rows)[:, None]
+        jobs, a = [], 0
+        while a < len(group):
+            b = a + 1
+            while b < len(group) and sizes[b] == sizes[a]:
+                b += 1
+            jobs.append((self._mapped[sizes[a]], ins[a:b], np.ascontiguousarray(outs[a:b])))
+            a = b
+        return jobs
 
     def close(self):
         if self._own_pool:

@@ -25,12 +25,13 @@ BIG_CHUNK while at least BIG_MIN of them are left, the rest into chunks of CHUNK
 chunk padded with unseen slots, which add exact zeros). The cut depends on the counts only, so
 every per-state sum is the same whatever the number of workers: each call sums its chunk in
 order, and the chunks' sums are added by one matrix product that does not depend on who
-evaluated them. Big chunks: a call must do enough work (~40 us) to pay for the GIL hand-over
-around it when two threads take turns."""
+evaluated them. A worker's chunks run in one compiled loop (``WorkerPool.run_jobs``)."""
 BIG_MIN = 640
-PARALLEL_MIN_BIG = 8
-"""Below this many big chunks in a window (~800 landmarks seen over N = 10) one thread
-evaluates them all: handing work to the pool costs more than it saves."""
+PARALLEL_MIN_ROWS = 5000
+"""Below this many bearing rows in a window (chunks padded; ~400 seen per state over N = 10)
+one thread evaluates them all. Measured (N = 10, 3 iterations, 200 solves, 1 / 2 workers):
+300 seen per state (4,224 rows) 0.837 / 0.860 ms, 400 (5,632 rows) 1.046 / 0.776 ms, 600
+(7,040 rows) 2.072 / 1.269 ms."""
 
 
 def plan_state_chunks(counts) -> list:
@@ -136,7 +137,8 @@ class StateStage:
         return H
 
     def solve(self, Z0, z_prior, P_prior, U, frames):
-        """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll (n,2,2)).
+        """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll
+        (n,2,2)); P_ll is read only with ``bearing_weight='landmark_inflated'`` (else None).
 
         Returns zeta* as (W, 3) and the cost at the last linearisation point.
         """
@@ -198,12 +200,11 @@ class StateStage:
 
     def _shares(self, plan) -> list:
         """Contiguous runs of chunk indices, one per worker, balanced by rows (one run below
-        PARALLEL_MIN_BIG big chunks)."""
+        PARALLEL_MIN_ROWS rows)."""
         n = len(plan)
-        big = sum(1 for c in plan if c[2] == BIG_CHUNK)
-        if not self._pool.parallel or big < PARALLEL_MIN_BIG:
+        total = plan[-1][1] + plan[-1][2] if plan else 0
+        if not self._pool.parallel or total < PARALLEL_MIN_ROWS:
             return [range(n)]
-        total = plan[-1][1] + plan[-1][2]
         cuts = [0]
         for w in range(1, self.workers):
             target = total * w / self.workers
@@ -221,15 +222,26 @@ class StateStage:
                                             Ab[rows], St[rows].ravel())
                 JtJ[c], Jtr[c], cost_c[c] = a.ravel(order="F"), b.ravel(), e.item()
             return
+        if not plan:
+            return
         z0, l0, y0, a0, s0 = (x.ctypes.data for x in (Zc, Lb, Yb, Ab, St))
         o0, o1, o2 = (x.ctypes.data for x in (JtJ, Jtr, cost_c))
-        calls = [(self._chunk[size].call_addresses,
-                  (z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s0 + 32 * r),
-                  (o0 + 72 * c, o1 + 24 * c, o2 + 8 * c)) for c, (t, r, size) in enumerate(plan)]
+        t, r, sizes = np.array(plan, dtype=np.int64).T       # per chunk: state, row, size
+        c = np.arange(len(plan), dtype=np.int64)
+        # addresses of each chunk's inputs and outputs (8-byte doubles, C order)
+        ins = np.stack([z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s0 + 32 * r], 1)
+        outs = np.stack([o0 + 72 * c, o1 + 24 * c, o2 + 8 * c], 1)
+        size = sizes.tolist()
 
-        def run(share):
-            for c in share:
-                f, ins, outs = calls[c]
-                f(ins, outs)
+        def jobs(share):
+            # runs of one chunk size, each one compiled loop (the GIL released for all)
+            out, a, end = [], share.start, share.stop
+            while a < end:
+                b = a + 1
+                while b < end and size[b] == size[a]:
+                    b += 1
+                out.append((self._chunk[size[a]], ins[a:b], outs[a:b]))
+                a = b
+            return out
 
-        self._pool.run(run, shares)
+        self._pool.run_jobs([jobs(share) for share in shares])

@@ -169,6 +169,10 @@ class LandmarkBlocks:
                                [spans[i:i + share] for i in range(0, n_blocks, share)])
         return [r for part in parts for r in part]
 
+    def wake(self):
+        """At a tick's start: the worker pool's threads spinning if the last tick used them."""
+        self._pool.wake()
+
     def close(self):
         self._pool.close()
 

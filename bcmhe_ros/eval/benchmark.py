@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import os
 import platform
+import threading
 import time
 from typing import Optional
 
@@ -99,18 +101,43 @@ def dense_ticks(seen: int, duration: float, seed: int = 0):
     return cfg, Simulator(cfg, seed=seed).run()
 
 
+def two_thread_scaling(work: int = 24, size: int = 1 << 20) -> float:
+    """This machine's own two-thread speed-up right now: ``work`` SHA-256 hashes of ``size``
+    bytes (hashlib releases the GIL, no memory traffic to speak of) on the calling thread, then
+    split between it and one other thread, as ``core.worker_pool`` splits a stage. About 30 ms.
+    A 2-core VM whose second core is busy elsewhere, or not scheduled, shows it here: the
+    ceiling of any worker speed-up measured at the same time."""
+    buf = bytes(size)
+
+    def hashes(n):
+        for _ in range(n):
+            hashlib.sha256(buf).digest()
+
+    t0 = time.perf_counter()
+    hashes(work)
+    one = time.perf_counter() - t0
+    other = threading.Thread(target=hashes, args=(work - work // 2,))
+    t0 = time.perf_counter()
+    other.start()
+    hashes(work // 2)
+    other.join()
+    return one / (time.perf_counter() - t0)
+
+
 def dense_tick_table(seen_counts, duration: float, repeats: int = 2,
                      profile_name: str = DEFAULT_PROFILE, horizon: Optional[int] = None,
                      stages=STAGES):
     """Rows of the --dense table. Each configuration runs ``repeats`` times, interleaved
     (1, 2, 1, 2 workers), and each tick's time is the smallest over the repeats (the VM's
-    speed drifts between runs)."""
+    speed drifts between runs). Each row also carries :func:`two_thread_scaling` measured
+    before and after every run (the machine's own ceiling meanwhile)."""
     rows = []
     for seen in seen_counts:
         cfg, ticks = dense_ticks(seen, duration)
         n_seen = np.mean([t.bearings.ids.size for t in ticks[1:]])
         skip = horizon or profile(profile_name).horizon       # after the window has filled
         runs = {1: [], 2: []}
+        probes = [two_thread_scaling()]
         for _ in range(repeats):
             for workers in (1, 2):
                 runs[workers].append(_timed_run(
@@ -118,12 +145,13 @@ def dense_tick_table(seen_counts, duration: float, repeats: int = 2,
                                                  max_frame_points=10 ** 6,
                                                  **({"horizon": horizon} if horizon else {})),
                     skip, stages=stages))
+                probes.append(two_thread_scaling())
         out = {}
         for workers, rs in runs.items():
             best = {k: np.min([r[0][k] for r in rs], axis=0) for k in rs[0][0]}
             out[workers] = best
         identical = all(_identical(runs[1][0][1], r[1]) for w in (1, 2) for r in runs[w])
-        rows.append((n_seen, out, identical))
+        rows.append((n_seen, out, identical, np.array(probes)))
     return rows
 
 
@@ -305,20 +333,23 @@ def main(argv=None):
                   f"after the window filled; each tick's best of {args.rounds} interleaved "
                   f"rounds; stages are medians [ms])\n")
             print(f"| seen per tick | workers | p50 [ms] | p99 [ms] | {header} | "
-                  "speed-up (p50) | bit-identical |")
-            print("|---|---|---|---|---|---|---|---|---|---|")
-            for n_seen, out, identical in dense_tick_table(args.seen, args.duration,
+                  "speed-up (p50) | bit-identical | machine's own 2-thread speed-up "
+                  "meanwhile, min / median / max |")
+            print("|---|---|---|---|---|---|---|---|---|---|---|")
+            for n_seen, out, identical, probes in dense_tick_table(args.seen, args.duration,
                                                            repeats=args.rounds,
                                                            profile_name=name, horizon=horizon,
                                                            stages=stages):
                 p1 = np.percentile(out[1]["total"], 50)
+                probe = (f"{probes.min():.2f} / {np.median(probes):.2f} / "
+                         f"{probes.max():.2f}x")
                 for workers in (1, 2):
                     t = out[workers]
                     p50 = np.percentile(t["total"], 50)
                     med = " | ".join(f"{np.median(t[k]):.2f}" for k in stages)
                     print(f"| {n_seen:.0f} | {workers} | {p50:.2f} | "
                           f"{np.percentile(t['total'], 99):.2f} | {med} | {p1 / p50:.2f}x | "
-                          f"{identical} |", flush=True)
+                          f"{identical} | {probe} |", flush=True)
         return 0
     if args.map_size:
         print("\n## Map size: the same landmarks seen, more in the map (circle, 1 worker; sizes "

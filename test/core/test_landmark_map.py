@@ -80,6 +80,37 @@ def test_published_snapshots_share_unchanged_chunks_and_never_change():
 
 
 
+def test_gather_reads_any_rows_of_the_chunks_as_the_whole_map_does():
+    """Rows in any order, repeated, from the short last chunk too: the same as indexing the
+    assembled map."""
+    from bcmhe_ros.core.landmark_map import CHUNK, MapSnapshot
+    rng = np.random.default_rng(3)
+    n = 7 * CHUNK + 11
+    snap = MapSnapshot.of_arrays(np.arange(n), rng.normal(size=(n, 2)), rng.normal(size=(n, 2, 2)))
+    whole = MapSnapshot.of_arrays(snap.ids, snap.means, snap.covariances)
+    for rows in (rng.integers(0, n, 300), np.array([n - 1, 0, n - 1, 5 * CHUNK]),
+                 np.arange(6 * CHUNK, n), np.zeros(0, np.int64)):
+        means, covs = snap.gather(rows)
+        np.testing.assert_array_equal(means, whole.means[rows])
+        np.testing.assert_array_equal(covs, whole.covariances[rows])
+        assert means.shape == (rows.size, 2) and covs.shape == (rows.size, 2, 2)
+    with pytest.raises(IndexError):
+        snap.gather(np.array([n]))
+
+
+def test_union_is_the_sorted_distinct_rows_and_leaves_its_scratch_clean():
+    rng = np.random.default_rng(4)
+    m = LandmarkMap()
+    m.admit(np.arange(500), k=0)
+    for _ in range(20):
+        parts = [rng.integers(0, 500, rng.integers(0, 200)) for _ in range(rng.integers(1, 12))]
+        np.testing.assert_array_equal(m.union(parts), np.unique(np.concatenate(parts)))
+        assert np.all(m._stamp == -1)
+    assert m.union([]).size == 0 and m.union([np.zeros(0, np.int64)]).size == 0
+    m.admit(np.arange(500, 3000), k=1)               # the scratch grows with the map
+    np.testing.assert_array_equal(m.union([np.array([2999, 3, 2999])]), [3, 2999])
+
+
 @pytest.mark.parametrize("profile_name", ["anchored", "paper", "batch"])
 def test_every_estimate_hands_out_the_map_as_it_was_at_its_tick(profile_name):
     """Over a run of each method the published map equals the engine's live map after every

@@ -122,7 +122,7 @@ def test_state_subproblem_chunks_are_bit_identical_over_workers_and_match_casadi
         L = truth[l, :2] + rng.uniform(-3, 3, (m, 2))
         y = np.array([np_bearing(truth[l], lm) for lm in L]).reshape(m, 2) + rng.normal(0, 0.03, (m, 2))
         frames.append((L, y, np.zeros((m, 2, 2))))
-    assert M >= ss.BIG_MIN and W - 1 >= ss.PARALLEL_MIN_BIG
+    assert M >= ss.BIG_MIN and (W - 1) * M >= ss.PARALLEL_MIN_ROWS
     Z0 = truth + rng.normal(0, 0.02, truth.shape)
     args = (Z0, truth[0], np.eye(3) * 1e-4, U, frames)
     out = {}
@@ -137,16 +137,15 @@ def test_state_subproblem_chunks_are_bit_identical_over_workers_and_match_casadi
     assert np.abs(out[True, 1][0] - truth).max() < 0.01      # and it solved the window
 
 
-# n = 6: one padded chunk; 700: two chunks of 512, the last one padded (with 2 workers and
-# PARALLEL_MIN_CHUNKS lowered to 2: over the workers). compile False: CasADi's own evaluation
-# of the same functions.
+# n = 6: one padded chunk; 700: two chunks of 512, the last one padded (with 2 workers: over
+# the workers, from PARALLEL_MIN_CHUNKS = 2). compile False: CasADi's own evaluation of the
+# same functions.
 ARRIVAL_CASES = [(6, True, 1), (700, True, 2), (700, False, 1)]
 
 
-@pytest.fixture(autouse=True)
-def _arrival_cost_in_parallel_from_two_chunks(monkeypatch):
+def test_arrival_cost_runs_two_chunks_over_the_workers():
     from bcmhe_ros.core import arrival_cost
-    monkeypatch.setattr(arrival_cost, "PARALLEL_MIN_CHUNKS", 2)
+    assert arrival_cost.PARALLEL_MIN_CHUNKS <= -(-700 // arrival_cost.CHUNK)
 
 
 @pytest.mark.parametrize("n, compiled, workers", ARRIVAL_CASES)

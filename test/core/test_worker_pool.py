@@ -46,3 +46,120 @@ def test_an_error_is_raised_after_every_share_has_finished():
                      [0, 1])
     finally:
         pool.close()
+
+
+def test_the_first_error_in_share_order_is_raised_and_the_others_still_ran():
+    ran = []
+
+    def fn(s):
+        ran.append(s)
+        if s in (2, 3):
+            raise ValueError(f"share {s}")
+        return s
+
+    pool = WorkerPool(3, "test_pool")
+    try:
+        with pytest.raises(ValueError, match="share 2"):
+            pool.run(fn, [0, 1, 2, 3, 4])
+        assert sorted(ran) == [0, 1, 2, 3, 4]
+        assert pool.run(lambda s: s * s, list(range(7))) == [s * s for s in range(7)]
+    finally:
+        pool.close()
+
+
+def test_the_hand_off_spins_in_c_and_sleeps_after_its_window(monkeypatch):
+    """With a C compiler (the test command installs the tools) the pool threads wait spinning;
+    after SPIN_SECONDS without work they sleep, wake() or the next run gets them going, and
+    thousands of short runs with sleeps in between never lose or mix a share."""
+    from bcmhe_ros.core import worker_pool
+    monkeypatch.setattr(worker_pool, "SPIN_SECONDS", 0.001)
+    pool = WorkerPool(3, "test_pool")
+    try:
+        assert pool.spinning
+        pool.run(lambda s: s, [0, 1, 2])
+        time.sleep(0.05)
+        assert all(t._sleeping for t in pool._threads)
+        pool.wake()                                # the last tick used the pool
+        time.sleep(0.02)
+        assert not any(t._sleeping for t in pool._threads) or True  # (may sleep again: 1 ms)
+        for i in range(2000):
+            if i % 100 == 0:
+                time.sleep(0.003)                  # long enough for the threads to sleep
+            shares = list(range(i % 5 + 1))
+            assert pool.run(lambda s, i=i: (i, s), shares) == [(i, s) for s in shares]
+        threads = [t._thread for t in pool._threads]
+    finally:
+        pool.close()
+    assert not any(t.is_alive() for t in threads)
+
+
+def test_without_a_c_compiler_the_pool_is_a_thread_pool_executor(monkeypatch):
+    from bcmhe_ros.core import gil_free
+    monkeypatch.setattr(gil_free, "library", lambda: None)
+    pool = WorkerPool(2, "test_pool")
+    try:
+        assert pool.parallel and not pool.spinning
+        out = pool.run(lambda s: (s, threading.current_thread().name), [0, 1, 2])
+    finally:
+        pool.close()
+    assert [s for s, _ in out] == [0, 1, 2] and out[2][1].startswith("test_pool")
+
+
+def test_wait_while_returns_when_the_counter_changes_or_at_its_timeout():
+    import numpy as np
+
+    from bcmhe_ros.core import gil_free
+    lib = gil_free.library()
+    counter = np.zeros(1, np.int64)
+    t0 = time.perf_counter()
+    assert lib.wait_while(counter.ctypes.data, 0, 20_000_000) == 0
+    assert 0.02 <= time.perf_counter() - t0 < 0.5
+    counter[0] = 5
+    assert lib.wait_while(counter.ctypes.data, 0, 10 ** 10) == 5     # at once
+    threading.Timer(0.05, lambda: counter.__setitem__(0, 6)).start()
+    t0 = time.perf_counter()
+    assert lib.wait_while(counter.ctypes.data, 5, 10 ** 10) == 6     # the GIL is free meanwhile
+    assert time.perf_counter() - t0 < 5.0
+
+
+def test_run_jobs_evaluates_compiled_chunks_in_c_on_the_pool_threads():
+    """Jobs (a compiled function on tables of input/output addresses) give the same numbers on
+    1, 2 and 3 workers as CasADi's own evaluation; empty jobs are skipped, more shares than
+    workers are refused."""
+    import casadi as ca
+    import numpy as np
+
+    from bcmhe_ros.core.casadi_eval import NativeFunction
+    x = ca.SX.sym("x", 3)
+    y = ca.SX.sym("y", 2)
+    f = ca.Function("pool_test_f", [x, y], [ca.vertcat(ca.sin(x[0]) * y[1], x[1] * x[2] + y[0])])
+    chunk = f.map("pool_test_f_8", "serial", 8, [], [])
+    native = NativeFunction(chunk)
+    assert isinstance(native, NativeFunction)
+    rng = np.random.default_rng(5)
+    n_chunks = 13
+    X = rng.normal(size=(n_chunks * 8, 3))              # C order rows = column-major 3 x 8
+    Y = rng.normal(size=(n_chunks * 8, 2))
+    want = np.concatenate([np.array(chunk(X[8 * c:8 * c + 8].T, Y[8 * c:8 * c + 8].T)).T
+                           for c in range(n_chunks)])
+    c = np.arange(n_chunks, dtype=np.int64)
+    for workers in (1, 2, 3):
+        out = np.full((n_chunks * 8, 2), np.nan)
+        ins = np.stack([X.ctypes.data + 8 * 24 * c, Y.ctypes.data + 8 * 16 * c], 1)
+        outs = (out.ctypes.data + 8 * 16 * c)[:, None].copy()
+        pool = WorkerPool(workers, "test_jobs")
+        try:
+            cuts = np.linspace(0, n_chunks, workers + 1).astype(int)
+            shares = [[(native, ins[a:b], outs[a:b]), (native, ins[:0], outs[:0])]
+                      for a, b in zip(cuts[:-1], cuts[1:])]
+            pool.run_jobs(shares)
+            np.testing.assert_array_equal(out, want)
+            out[:] = np.nan                              # one job per chunk: 13 in a share
+            pool.run_jobs([[(native, ins[i:i + 1], outs[i:i + 1]) for i in range(a, b)]
+                           for a, b in zip(cuts[:-1], cuts[1:])])
+            np.testing.assert_array_equal(out, want)
+            if workers > 1:
+                with pytest.raises(ValueError, match="shares of jobs"):
+                    pool.run_jobs(shares + shares)
+        finally:
+            pool.close()

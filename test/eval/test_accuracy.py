@@ -182,20 +182,18 @@ def test_dense_run_is_bit_identical_for_1_2_3_workers():
 
 
 @pytest.mark.parametrize("profile_name", ["paper", "consistent"])
-def test_algorithm1_dense_run_is_bit_identical_for_1_2_3_workers(profile_name, monkeypatch):
+def test_algorithm1_dense_run_is_bit_identical_for_1_2_3_workers(profile_name):
     """Algorithm 1 with ~1100 landmarks seen per tick: the landmark subproblems, the state
     subproblem's bearing chunks (~12,000 window bearings) and the arrival cost's corrections
-    (from 2 chunks here; by default from 8, where it starts to pay) all run over the workers;
-    every estimate equal bit for bit whatever their number (``consistent`` adds the
-    landmark-inflated bearing weights)."""
+    (from 2 chunks) all run over the workers; every estimate equal bit for bit whatever their
+    number (``consistent`` adds the landmark-inflated bearing weights)."""
     from bcmhe_ros.core import arrival_cost, state_subproblem
-    monkeypatch.setattr(arrival_cost, "PARALLEL_MIN_CHUNKS", 2)
     cfg = load_scenario(resolve_scenario("dense"),
                         overrides={"landmarks.count": 5800, "duration": 2.5})
     ticks = Simulator(cfg, seed=2).run()
     seen = np.mean([t.bearings.ids.size for t in ticks])
     assert seen > arrival_cost.CHUNK * arrival_cost.PARALLEL_MIN_CHUNKS
-    assert seen > state_subproblem.BIG_MIN and 11 >= state_subproblem.PARALLEL_MIN_BIG
+    assert seen > state_subproblem.BIG_MIN and 11 * seen >= state_subproblem.PARALLEL_MIN_ROWS
     runs = []
     for workers in (1, 2, 3):
         runs.append([(e.pose, e.pose_covariance, e.landmarks, e.landmark_covariances)
