@@ -21,6 +21,7 @@ worker count (docs/design.md S12).
 """
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 from typing import Callable, Optional, Sequence
@@ -61,11 +62,13 @@ class _PoolThread:
             self._event.set()
 
     def post_python(self, fn, shares):
+        self.collect()                      # the last task is done (also after an interrupt)
         self._task = (fn, shares)
         self._post(gf.PYTHON_TASK)
 
     def post_jobs(self, jobs):
         """jobs: [(NativeFunction, in_table, out_table)], run in order."""
+        self.collect()                      # the last task is done (also after an interrupt)
         words = np.array([f.job(ins, outs, self.slot) for f, ins, outs in jobs
                           if ins.shape[0]], dtype=np.int64).reshape(-1, gf.JOB_WORDS)
         self.ctl[gf.N_JOBS] = words.shape[0]
@@ -91,6 +94,7 @@ class _PoolThread:
         return int(self.ctl[gf.CODE])
 
     def close(self):
+        self.collect()
         self._post(gf.STOP_TASK)
         self._event.set()
         self._thread.join()
@@ -124,17 +128,28 @@ class _PoolThread:
 class WorkerPool:
     def __init__(self, workers: int, name: str):
         self.workers = max(1, int(workers))
+        self._name = name
         self._threads: list = []
         self._pool: Optional[ThreadPoolExecutor] = None
         self._used = False
+        self._start()
+
+    def _start(self):
+        """Start the pool threads (again in a forked child, which has none of its parent's)."""
+        self._pid = os.getpid()
+        self._threads, self._pool = [], None
         if self.workers > 1:
             lib = gf.library()
             if lib is not None:
-                self._threads = [_PoolThread(f"{name}_{i}", lib, i)
+                self._threads = [_PoolThread(f"{self._name}_{i}", lib, i)
                                  for i in range(self.workers - 1)]
             else:
                 self._pool = ThreadPoolExecutor(max_workers=self.workers - 1,
-                                                thread_name_prefix=name)
+                                                thread_name_prefix=self._name)
+
+    def _alive(self):
+        if self._pid != os.getpid() and self.parallel:
+            self._start()
 
     @property
     def parallel(self) -> bool:
@@ -162,6 +177,7 @@ class WorkerPool:
         first error in share order)."""
         if not self.parallel or len(shares) <= 1:
             return [fn(s) for s in shares]
+        self._alive()
         if self._pool is not None:
             futures = [self._pool.submit(fn, s) for s in shares[1:]]
             try:
@@ -195,6 +211,7 @@ class WorkerPool:
             for f, ins, outs in share:
                 f.call_many(ins, outs)
 
+        self._alive()
         if not self._threads or len(shares) <= 1:
             self.run(here, shares)
             return

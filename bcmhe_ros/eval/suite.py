@@ -334,7 +334,8 @@ def per_tick_series(est: Estimate, truth_poses, truth_landmarks, sample: bool = 
     """Per-tick errors of one run as float32 arrays (K,): ``pos`` ||x_hat - x|| [m],
     ``heading`` |wrap(theta_hat - theta)| [rad], ``landmark`` mean ||l_hat - l|| over the
     landmarks in the map at that tick [m] (NaN without a map); with ``sample`` also the true
-    and estimated poses (K, 3) and the final map: ids, estimates, 2x2 covariances, truth."""
+    and estimated poses (K, 3), the pose covariances (the ticks that have one, 3x3) and the
+    final map: ids, estimates, 2x2 covariances, truth."""
     truth_poses = np.asarray(truth_poses, float)
     out = {"pos": np.linalg.norm(est.poses[:, :2] - truth_poses[:, :2], axis=1),
            "heading": np.abs(wrap_angle(est.poses[:, 2] - truth_poses[:, 2])),
@@ -353,6 +354,9 @@ def per_tick_series(est: Estimate, truth_poses, truth_landmarks, sample: bool = 
                        [est.landmark_covariances.get(j, np.full((2, 2), np.nan))
                         for j in ids]).reshape(-1, 2, 2),
                    true_landmarks=np.array([truth_landmarks[j] for j in sorted(truth_landmarks)]))
+        ks = sorted(est.pose_covariances)
+        out.update(pose_covariance_ticks=np.array(ks, dtype=np.int64),
+                   pose_covariances=np.array([est.pose_covariances[k] for k in ks]).reshape(-1, 3, 3))
     return out
 
 
@@ -563,6 +567,9 @@ def _parser(prog: str) -> _Parser:
                    help="change an estimator setting for every bcmhe run (repeatable), e.g. "
                         "--set arrival_frame=map --set inflation_landmarks=0")
     p.add_argument("--out", default="runs/suite", help="output directory (default runs/suite)")
+    p.add_argument("--trajectories", action="store_true",
+                   help="also write every run's poses, truth, pose covariances and final map to "
+                        "OUT/trajectories/<scenario>_seed<seed>_<method>.npz")
     return p
 
 
@@ -603,6 +610,13 @@ def _write(path: Path, text: str):
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
+
+
+def _write_trajectory(directory: Path, rec: dict, series: dict):
+    """One run's per-tick errors, poses, truth, pose covariances and final map (``np.load``)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    name = f"{rec['scenario']}_seed{rec['seed']}_{rec['method'].replace(':', '_')}.npz"
+    np.savez_compressed(directory / name, **{k: np.asarray(v) for k, v in series.items()})
 
 
 def main(argv=None, prog: str = "suite") -> int:
@@ -648,6 +662,7 @@ def main(argv=None, prog: str = "suite") -> int:
         parser.error(f"--out {str(out)!r} is not a writable directory: {e.strerror or e}")
 
     jobs = [Job(name, str(paths[name]), overrides, seed, m, args.cov_every,
+                series=args.trajectories, sample=args.trajectories,
                 settings=changes if m.startswith("bcmhe:") else ())
             for name in names for seed in range(args.seeds) for m in methods]
     size = {n: load_scenario(paths[n], dict(overrides)) for n in names}
@@ -662,6 +677,9 @@ def main(argv=None, prog: str = "suite") -> int:
     with open(partial, "w", encoding="utf-8") as log, \
             tqdm(total=len(jobs), unit="run", disable=not sys.stderr.isatty()) as bar:
         for rec in run_jobs(order, args.jobs):
+            series = rec.pop("series", None)
+            if series is not None:
+                _write_trajectory(out / "trajectories", rec, series)
             records.append(rec)
             log.write(json.dumps(rec) + "\n")
             log.flush()

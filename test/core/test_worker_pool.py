@@ -163,3 +163,56 @@ def test_run_jobs_evaluates_compiled_chunks_in_c_on_the_pool_threads():
                     pool.run_jobs(shares + shares)
         finally:
             pool.close()
+
+
+def test_a_forked_child_gets_pool_threads_of_its_own():
+    """A child forked after the pool started has none of its threads: the pool starts new
+    ones instead of waiting for threads that do not exist there."""
+    import os
+    pool = WorkerPool(2, "test_fork")
+    try:
+        assert pool.run(lambda s: s + 1, [0, 1]) == [1, 2]
+        pid = os.fork()
+        if pid == 0:                                   # the child: must not hang
+            try:
+                ok = pool.run(lambda s: (s, threading.current_thread().name), [0, 1])
+                os._exit(0 if ok[1][0] == 1 and ok[1][1].startswith("test_fork") else 3)
+            except BaseException:
+                os._exit(4)
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            time.sleep(0.01)
+        else:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child's pool hung")
+        assert os.waitstatus_to_exitcode(status) == 0
+        assert pool.run(lambda s: s * 2, [1, 2]) == [2, 4]   # the parent's pool still works
+    finally:
+        pool.close()
+
+
+def test_an_interrupted_wait_does_not_let_the_next_task_overwrite_a_running_one():
+    """If the caller's wait is interrupted (a KeyboardInterrupt in ``collect``; here: a task
+    posted and never collected), the next task is posted only after the running one ended."""
+    pool = WorkerPool(2, "test_interrupt")
+    try:
+        t = pool._threads[0]
+        started = threading.Event()
+
+        def slow(s):
+            started.set()
+            time.sleep(0.2)
+            return s
+
+        t.post_python(slow, [7])
+        started.wait(5)
+        t2 = time.perf_counter()
+        assert pool.run(lambda s: s, [0, 1]) == [0, 1]     # posts after the slow task ended
+        assert time.perf_counter() - t2 > 0.1
+        assert t.results() == [(True, 1)]
+    finally:
+        pool.close()

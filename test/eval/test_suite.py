@@ -199,3 +199,25 @@ def test_set_changes_the_settings_of_our_runs_only(tmp_path, capsys):
         cfg, "anchored", workers=1, arrival_frame="map", inflation_landmarks=0.0))])
     rmse = float(np.sqrt(np.mean(np.sum((poses[:, :2] - truth[:, :2]) ** 2, axis=1))))
     assert ours_b["pos_rmse_m"] == pytest.approx(rmse, rel=1e-12)
+
+
+def test_trajectories_hold_each_runs_poses_truth_covariances_and_map(tmp_path, capsys):
+    """--trajectories: one .npz per run; its errors are those of its poses against its truth,
+    and agree with the run's RMSE in runs.jsonl."""
+    out = tmp_path / "t"
+    assert suite.main(["--scenarios", "corridor_snake", "--seeds", "1", "--duration", "3",
+                       "--methods", "dr_inertial", "isam2", "bcmhe", "--profiles", "anchored",
+                       "--jobs", "1", "--trajectories", "--out", str(out)]) == 0
+    runs, _ = read(out)
+    assert len(runs) == 3 and all("series" not in r for r in runs)
+    for r in runs:
+        z = np.load(out / "trajectories" / f"corridor_snake_seed0_{r['method'].replace(':', '_')}.npz")
+        assert z["poses"].shape == z["truth_poses"].shape == (31, 3)
+        err = np.linalg.norm(z["poses"][:, :2] - z["truth_poses"][:, :2], axis=1)
+        np.testing.assert_allclose(z["pos"], err, rtol=1e-6, atol=1e-7)
+        assert np.sqrt(np.mean(err ** 2)) == pytest.approx(r["pos_rmse_m"], rel=1e-9)
+        if r["method"] != "dr_inertial":
+            C = z["pose_covariances"]
+            assert C.shape[1:] == (3, 3) and len(C) == len(z["pose_covariance_ticks"]) > 0
+            assert np.all(np.linalg.eigvalsh(C) > 0)
+            assert len(z["landmark_ids"]) == len(z["landmarks"]) > 0
