@@ -9,8 +9,9 @@
 
 ``--dense``: the whole tick of the default estimator and of Algorithm 1 (``paper``, N = 10)
 with 100, 300, 1000 and 3000 landmarks seen per tick (the suite's dense map made denser), at
-1 and 2 workers: p50/p99 of the tick, the per-stage medians, the speed-up, and a check that
-the estimates are bit-identical.
+1 and 2 workers: p50/p99 of the tick, the per-stage medians, the speed-up, a check that
+the estimates are bit-identical, and this machine's own two-thread speed-up measured between
+the runs (``two_thread_scaling``).
 ``--map-size``: the per-tick cost with 1,000, 10,000 and 100,000 landmarks in the map at the
 same ~33 seen per tick (the circle, its map padded at tick 0 with landmarks never seen again),
 default profile and ``paper``, and the estimator's memory per mapped landmark.
