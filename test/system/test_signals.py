@@ -28,11 +28,15 @@ def _burst(y, extra=20_000):
     return conv.bearings_to_msg(BearingFrame(y.stamp_ns, ids, Y))
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_estimator_node_stops_cleanly_during_a_slow_callback(context, sig):
+@pytest.mark.parametrize('sig, workers', [(signal.SIGINT, 1), (signal.SIGTERM, 1),
+                                          (signal.SIGINT, 2), (signal.SIGTERM, 2)])
+def test_estimator_node_stops_cleanly_during_a_slow_callback(context, sig, workers):
+    """With 2 workers the burst tick runs its landmark blocks on the pool, whose thread
+    spins in C: the signal must still end the process cleanly."""
     proc = subprocess.Popen(
         [sys.executable, '-m', 'bcmhe_ros.ros.estimator_node', '--ros-args',
-         '-p', 'max_frame_points:=30000'], cwd=REPO, env=child_env(PYTHONFAULTHANDLER='1'),
+         '-p', 'max_frame_points:=30000', '-p', f'workers:={workers}'], cwd=REPO,
+        env=child_env(PYTHONFAULTHANDLER='1'),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     feeder = Node('feeder', context=context)
     pubs = {t.stream: feeder.create_publisher(t.msg_class, t.relative, t.qos)
