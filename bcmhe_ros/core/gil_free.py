@@ -17,8 +17,9 @@ waited for the GIL the pool thread held, took 311-488 us against 320 us alone. S
 - ``wait_while`` is the caller's wait for a pool thread's ``done`` counter, GIL released;
 - ``store`` writes a counter with release order, so a job's words are visible before it.
 
-A control block is an int64 array of ``CONTROL_WORDS`` (layout in the C below). Without a C compiler :func:`library` returns None (the pool then uses a
-ThreadPoolExecutor and the stages their uncompiled paths). This module never imports rclpy.
+A control block is an int64 array of ``CONTROL_WORDS`` (layout in the C below). Without a C
+compiler :func:`library` returns None (the pool then uses a ThreadPoolExecutor and the stages
+their uncompiled paths). This module never imports rclpy.
 """
 from __future__ import annotations
 

@@ -79,9 +79,19 @@ def test_the_hand_off_spins_in_c_and_sleeps_after_its_window(monkeypatch):
         pool.run(lambda s: s, [0, 1, 2])
         time.sleep(0.05)
         assert all(t._sleeping for t in pool._threads)
-        pool.wake()                                # the last tick used the pool
-        time.sleep(0.02)
-        assert not any(t._sleeping for t in pool._threads) or True  # (may sleep again: 1 ms)
+        monkeypatch.setattr(worker_pool, "SPIN_SECONDS", 0.3)   # awake long enough to see
+        pool.wake()                                # the last tick used the pool: they wake
+        awake, deadline = set(), time.monotonic() + 5.0
+        while len(awake) < 2 and time.monotonic() < deadline:
+            awake |= {i for i, t in enumerate(pool._threads) if not t._sleeping}
+            time.sleep(0.001)
+        assert awake == {0, 1}
+        monkeypatch.setattr(worker_pool, "SPIN_SECONDS", 0.001)
+        time.sleep(0.6)
+        assert all(t._sleeping for t in pool._threads)
+        pool.wake()                                # no work since the last wake: they sleep on
+        time.sleep(0.05)
+        assert all(t._sleeping for t in pool._threads)
         for i in range(2000):
             if i % 100 == 0:
                 time.sleep(0.003)                  # long enough for the threads to sleep
