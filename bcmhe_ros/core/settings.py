@@ -217,7 +217,8 @@ class EstimatorSettings:
     workers: int = setting(
         1, "Threads a tick's per-landmark and per-bearing work runs on (the landmark "
         "subproblems or blocks; bcd: also the state subproblem's bearings and the arrival cost), "
-        "each stage from a measured size on; results are identical for any count.",
+        "each stage from a measured size on; results are identical for any count. With 2 or "
+        "more, a pool thread spins up to 2 ms after each parallel stage instead of sleeping.",
         low=1, strict=False)
     chunk_size: int = setting(
         256, "bcd: most landmarks per compiled call: 8, 16, ..., 256 (each worker takes one share).",
