@@ -27,6 +27,7 @@ from typing import Optional
 
 import numpy as np
 
+from . import gil_free
 from .arrival_cost import ArrivalCost
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
@@ -311,7 +312,22 @@ class Algorithm1:
         where[rows] = np.arange(L)
         Yw = np.zeros((L, W, 2))
         Aw = np.zeros((L, W))
+        lib = gil_free.library() if self.settings.compile_functions else None
         try:
+            if lib is not None:                      # one C pass (the same copies)
+                idx = [np.ascontiguousarray(f[0], dtype=np.int64) for f in frames]
+                ys = [np.ascontiguousarray(f[1], dtype=float) for f in frames]
+                sizes = np.array([a.size for a in idx], dtype=np.int64)
+                if any(y.shape != (a.size, 2) for a, y in zip(idx, ys)):
+                    raise ValueError("a window frame's rows and bearings differ in number")
+                idx_at = np.array([a.ctypes.data for a in idx], np.int64)   # kept alive
+                y_at = np.array([y.ctypes.data for y in ys], np.int64)      # for the call
+                bad = lib.window_bearings(where.ctypes.data, where.size, W, sizes.ctypes.data,
+                                          idx_at.ctypes.data, y_at.ctypes.data, Yw.ctypes.data,
+                                          Aw.ctypes.data)
+                if bad:
+                    raise ValueError(f"window frame {bad - 1} holds a row outside the map")
+                return Yw, Aw
             for w, (idx, y) in enumerate(frames):
                 r = where[idx]
                 sel = r >= 0

@@ -15,7 +15,10 @@ waited for the GIL the pool thread held, took 311-488 us against 320 us alone. S
   returns to Python only to run a Python task, to stop, or after ``spin`` seconds without
   work (the thread then sleeps on an event);
 - ``wait_while`` is the caller's wait for a pool thread's ``done`` counter, GIL released;
-- ``store`` writes a counter with release order, so a job's words are visible before it.
+- ``store`` writes a counter with release order, so a job's words are visible before it;
+- ``window_bearings`` lays out the window's bearings of the landmarks seen now for Algorithm
+  1's landmark subproblems: one pass over the window's ~11,000 bearings at 1,000 seen, where
+  numpy took five calls per window state (0.28 ms).
 
 A control block is an int64 array of ``CONTROL_WORDS`` (layout in the C below). Without a C
 compiler :func:`library` returns None (the pool then uses a ThreadPoolExecutor and the stages
@@ -96,6 +99,31 @@ void bcmhe_store(int64_t *word, int64_t value) {
 
 enum { POSTED, DONE, KIND, N_JOBS, CODE, JOBS, JOB_WORDS = 10 };
 
+/* The window's bearings of the landmarks seen now (Algorithm 1's (P_k,l,j) inputs): frame w
+   holds sizes[w] bearings, of map rows idx_addr[w] (int64) with bearings y_addr[w] (n x 2);
+   where[row] (n_where rows) is the row's place among the landmarks seen now, -1 if not seen
+   now. Writes Y[place, w] = y and A[place, w] = 1 into Y (L x W x 2) and A (L x W), zero on
+   entry. Returns 0, or 1 + the frame of a row outside where[] (nothing read out of it). */
+int64_t bcmhe_window_bearings(const int64_t *where, int64_t n_where, int64_t W,
+                              const int64_t *sizes, const int64_t *idx_addr,
+                              const int64_t *y_addr, double *Y, double *A) {
+    for (int64_t w = 0; w < W; w++) {
+        const int64_t *idx = (const int64_t *) (intptr_t) idx_addr[w];
+        const double *y = (const double *) (intptr_t) y_addr[w];
+        for (int64_t i = 0; i < sizes[w]; i++) {
+            if (idx[i] < 0 || idx[i] >= n_where)
+                return 1 + w;
+            int64_t r = where[idx[i]];
+            if (r >= 0) {
+                Y[2 * (r * W + w)] = y[2 * i];
+                Y[2 * (r * W + w) + 1] = y[2 * i + 1];
+                A[r * W + w] = 1.0;
+            }
+        }
+    }
+    return 0;
+}
+
 /* A pool thread: run the job tasks posted to ctl, starting after task `seen`. Returns the
    count of the first task that is not jobs (Python, stop: >= 1), or -1 - the count of the
    last task run after spin_ns without a new one. */
@@ -129,8 +157,8 @@ _loaded: dict = {}
 
 
 def library() -> Optional[SimpleNamespace]:
-    """The compiled helpers (``call_many``, ``wait_while``, ``store``, ``worker``: ctypes
-    functions taking addresses as ints), or None when no C compiler works. Built and loaded
+    """The compiled helpers (``call_many``, ``wait_while``, ``store``, ``worker``,
+    ``window_bearings``: ctypes functions taking addresses as ints), or None when no C compiler works. Built and loaded
     once per process."""
     with _lock:
         if "lib" not in _loaded:
@@ -142,7 +170,8 @@ def library() -> Optional[SimpleNamespace]:
                 spec = {"bcmhe_call_many": (ctypes.c_int, [ptr, i64, i64, i64] + [ptr] * 6),
                         "bcmhe_wait_while": (i64, [ptr, i64, i64]),
                         "bcmhe_store": (None, [ptr, i64]),
-                        "bcmhe_worker": (i64, [ptr, i64, i64])}
+                        "bcmhe_worker": (i64, [ptr, i64, i64]),
+                        "bcmhe_window_bearings": (i64, [ptr, i64, i64] + [ptr] * 5)}
                 fns = {}
                 for name, (restype, argtypes) in spec.items():
                     f = fns[name[len("bcmhe_"):]] = getattr(c, name)

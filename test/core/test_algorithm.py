@@ -244,3 +244,33 @@ def test_uncompiled_run_equals_the_compiled_one():
     for (p1, c1), (p2, c2) in zip(*runs):
         np.testing.assert_allclose(p2, p1, rtol=0, atol=1e-9)
         np.testing.assert_allclose(c2, c1, rtol=1e-7, atol=1e-15)
+
+
+def test_window_bearings_in_c_equal_the_numpy_layout():
+    """Algorithm 1's window bearings of the landmarks seen now (``gil_free.window_bearings``)
+    equal numpy's fancy-index layout bit for bit: rows not seen now skipped, empty frames,
+    frames that miss landmarks; a row outside the map is refused, the scratch left clean."""
+    from bcmhe_ros.core import gil_free
+    assert gil_free.library() is not None
+    rng = np.random.default_rng(11)
+    engines = [Algorithm1(profile("paper", compile_functions=c)) for c in (True, False)]
+    n_map = 700
+    for e in engines:
+        e.map.admit(np.arange(n_map) + 1000, k=0)
+    rows = np.sort(rng.choice(n_map, 300, replace=False))
+    frames = []
+    for w in range(11):
+        m = 0 if w == 3 else int(rng.integers(50, 400))
+        r = np.sort(rng.choice(n_map, m, replace=False)).astype(np.int64)
+        frames.append((r, rng.normal(size=(m, 2))))
+    frames.append((rows, rng.normal(size=(rows.size, 2))))
+    (Yc, Ac), (Yn, An) = (e._window_measurements(rows, frames) for e in engines)
+    np.testing.assert_array_equal(Yc, Yn)
+    np.testing.assert_array_equal(Ac, An)
+    assert Ac.sum() > rows.size and Ac[:, -1].all() and not Ac[:, 3].any()
+    bad = frames[:1] + [(np.array([5, 10 ** 7], np.int64), np.ones((2, 2)))]
+    with pytest.raises(ValueError, match="window frame 1 holds a row outside the map"):
+        engines[0]._window_measurements(rows, bad)
+    assert np.all(engines[0]._where == -1)
+    for e in engines:
+        e.close()
