@@ -125,7 +125,7 @@ class AnchoredMhe:
         self.Q_in_inv = np.linalg.inv(s.Q_in)
         self.links = s.motion_links
         self.window: deque = deque(maxlen=self.N + 1)
-        self.map = LandmarkMap()
+        self.map = LandmarkMap(s.compile_functions)
         self.attachments = Attachments()
         self._birth_pose = np.zeros((0, 3))       # per row: the pose it was initialised from
         self._birth_G = np.zeros((0, 2, 3))       # and d l / d zeta of that initialisation

@@ -85,7 +85,7 @@ class BatchMhe:
         self._ranges: dict = {}                   # this frame's ranges by id (if any)
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.window = Window(s.horizon)
-        self.map = LandmarkMap()
+        self.map = LandmarkMap(s.compile_functions)
         self._Rinv = np.linalg.inv(s.R_vis)
         self._Qinv = np.linalg.inv(s.Q_in)
         self._Pi = np.zeros((3, 3))        # joint covariance of the last tick

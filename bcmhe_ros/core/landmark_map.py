@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .id_index import IdIndex
+
 CHUNK = 64
 """Rows per chunk of a :class:`MapSnapshot`."""
 
@@ -96,8 +98,8 @@ def _frozen(*arrays):
 class LandmarkMap:
     """Landmark id -> row, and per row: estimate, covariance, initialisation, first tick."""
 
-    def __init__(self):
-        self._index: dict = {}
+    def __init__(self, compiled: bool = True):
+        self._index = IdIndex(compiled)          # landmark id -> row (C hash table, or a dict)
         self._ids = np.zeros(0, dtype=np.int64)
         self._l = np.zeros((0, 2))
         self._P = np.zeros((0, 2, 2))
@@ -106,7 +108,7 @@ class LandmarkMap:
         self._born = np.zeros(0, dtype=np.int64)
         self._n = 0
         self._chunks: list = []               # the published chunks (MapSnapshot)
-        self._dirty: set = set()              # chunks with rows changed since publishing
+        self._dirty = np.zeros(0, bool)       # per chunk: rows changed since publishing
         self._stamp = np.zeros(0, np.int64)   # scratch of ``union``: all -1 between calls
 
     def __len__(self) -> int:
@@ -147,7 +149,14 @@ class LandmarkMap:
     def touch(self, rows):
         """Rows the caller changed in place (through ``means`` / ``covariances``): their
         chunks are rebuilt at the next :meth:`published`."""
-        self._dirty.update(np.unique(np.asarray(rows, dtype=np.int64) // CHUNK).tolist())
+        self._mark(np.asarray(rows, dtype=np.int64) // CHUNK)
+
+    def _mark(self, chunks):
+        """Mark chunks (indices) as changed: O(len(chunks)), not a set of Python ints."""
+        n = self._ids.shape[0] // CHUNK + 1             # chunks of the capacity (and one)
+        if self._dirty.size < n:
+            self._dirty = np.concatenate([self._dirty, np.zeros(n - self._dirty.size, bool)])
+        self._dirty[chunks] = True
 
     def update(self, rows, means, covariances):
         """l_hat and Pi_jj of ``rows``."""
@@ -160,7 +169,8 @@ class LandmarkMap:
         n, n_chunks = self._n, -(-self._n // CHUNK)
         del self._chunks[n_chunks:]
         fresh = []
-        for c in sorted(self._dirty | set(range(len(self._chunks), n_chunks))):
+        self._mark(np.arange(len(self._chunks), n_chunks))   # chunks never published
+        for c in np.flatnonzero(self._dirty[:n_chunks]).tolist():
             if c >= n_chunks:
                 continue
             a, b = c * CHUNK, min(n, (c + 1) * CHUNK)
@@ -170,28 +180,23 @@ class LandmarkMap:
             else:
                 self._chunks.append(chunk)
             fresh.append(np.arange(a, b))
-        self._dirty.clear()
+        self._dirty[:] = False
         return MapSnapshot(n, tuple(self._chunks),
                            np.concatenate(fresh) if fresh else np.zeros(0, np.int64))
 
     def lookup(self, ids: np.ndarray) -> np.ndarray:
         """Rows of ``ids`` (M,), -1 for an id not in the map (nothing is added)."""
-        return np.array([self._index.get(j, -1) for j in ids.tolist()], dtype=np.int64)
+        return self._index.lookup(ids)
 
     def admit(self, ids: np.ndarray, k: int) -> tuple[np.ndarray, list]:
         """Rows of ``ids`` (M,), adding the unknown ones as first seen at tick k.
 
         Returns (rows (M,), positions in ``ids`` of the new ones); the new rows must then get
         their first estimate through :meth:`initialise`."""
-        rows = np.empty(ids.size, dtype=np.int64)
-        new = []
-        for n, j in enumerate(ids.tolist()):
-            i = self._index.get(j)
-            if i is None:
-                new.append(n)
-                i = self._append(j, k)
-            rows[n] = i
-        return rows, new
+        rows, new = self._index.admit(ids)
+        if new.size:
+            self._append(np.asarray(ids).reshape(-1)[new], k)
+        return rows, new.tolist()
 
     def initialise(self, rows: np.ndarray, means: np.ndarray, covariances: np.ndarray):
         """The first estimate of new rows, which is also their initialisation."""
@@ -199,10 +204,11 @@ class LandmarkMap:
         self._l_init[rows], self._P_init[rows] = means, covariances
         self.touch(rows)
 
-    def _append(self, landmark_id: int, k: int) -> int:
-        i = self._n
-        if i == self._ids.shape[0]:
-            cap = max(16, 2 * i)
+    def _append(self, new_ids: np.ndarray, k: int):
+        """Rows len(self) .. for ``new_ids``, first seen at tick k (the index has them)."""
+        i, m = self._n, new_ids.size
+        if i + m > self._ids.shape[0]:
+            cap = max(16, 2 * self._ids.shape[0], i + m)
 
             def grow(a):
                 out = np.zeros((cap,) + a.shape[1:], dtype=a.dtype)
@@ -212,19 +218,16 @@ class LandmarkMap:
             self._ids, self._born = grow(self._ids), grow(self._born)
             self._l, self._l_init = grow(self._l), grow(self._l_init)
             self._P, self._P_init = grow(self._P), grow(self._P_init)
-        self._ids[i] = landmark_id
-        self._born[i] = k
-        self._index[landmark_id] = i
-        self._n = i + 1
-        self._dirty.add(i // CHUNK)
-        return i
+        self._ids[i:i + m] = new_ids
+        self._born[i:i + m] = k
+        self._n = i + m
+        self._mark(np.arange(i // CHUNK, (i + m - 1) // CHUNK + 1))
 
     # -- snapshot / restore (the estimator's guard against a poisoned tick) -------------------
     def known_rows(self, ids) -> np.ndarray:
         """Rows of the ids of ``ids`` that are already in the map."""
-        get = self._index.get
-        return np.fromiter((i for i in (get(j) for j in np.asarray(ids).tolist())
-                            if i is not None), dtype=np.int64)
+        rows = self._index.lookup(ids)
+        return rows[rows >= 0]
 
     def union(self, parts) -> np.ndarray:
         """The distinct rows in ``parts`` (arrays of rows), sorted, as ``np.unique`` of their
@@ -252,10 +255,9 @@ class LandmarkMap:
     def restore(self, snap: tuple):
         """Undo the changes since :meth:`snapshot`: rows added since are removed."""
         n, rows, l, P = snap
-        for j in self._ids[n:self._n].tolist():
-            del self._index[j]
+        self._index.remove_last(self._ids[n:self._n])
         if self._n > n:
-            self._dirty.add(n // CHUNK)
+            self._mark(n // CHUNK)
         self._n = n
         self._l[rows], self._P[rows] = l, P
         self.touch(rows)
