@@ -29,6 +29,7 @@ import numpy as np
 
 from . import gil_free
 from .arrival_cost import ArrivalCost
+from .batched import inv2_lu
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
@@ -70,7 +71,7 @@ class Algorithm1:
                                       self._pool)
         self._Rinv = np.linalg.inv(s.R_vis)
         self.window = Window(s.horizon)
-        self.map = LandmarkMap()
+        self.map = LandmarkMap(s.compile_functions)
         self._smoothed: dict = {}   # tick -> zeta* from the last state subproblem
         self._where = np.full(0, -1, np.int64)    # map row -> row among the seen (scratch)
         self._last: Optional[TickEstimate] = None
@@ -234,7 +235,7 @@ class Algorithm1:
         U = np.vstack([r.u_in for r in past[1:]] + [u])
         frames = [self._state_frame(r.seen, r.bearings, k) for r in past] + \
             [self._state_frame(frame.rows, frame.bearings, k)]
-        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames)
+        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames, self.map.means)
         if self.settings.window_states == "smoothed":
             self._smoothed = {start.k + i: Z[i] for i in range(Z.shape[0])}
         return Z
@@ -284,11 +285,12 @@ class Algorithm1:
             prior_mean[old], prior_cov[old] = start.landmarks.gather(rows[old])
         frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
         Yw, Aw = self._window_measurements(rows, frames)
-        return prior_mean, np.linalg.inv(prior_cov), Yw, Aw
+        return prior_mean, inv2_lu(prior_cov), Yw, Aw
 
     def _state_frame(self, rows, bearings, k):
-        """(l_hat, y, Pi_jj) of the bearings of one window tick that enter (P_k,z): those of
-        landmarks tracked for at least ``state_landmark_min_age`` ticks (a parallax gate)."""
+        """(map rows, y, Pi_jj) of the bearings of one window tick that enter (P_k,z): those
+        of landmarks tracked for at least ``state_landmark_min_age`` ticks (a parallax gate).
+        The state stage reads l_hat of the rows from the map."""
         s = self.settings
         if s.state_landmark_min_age:
             keep = self.map.born[rows] <= k - s.state_landmark_min_age
@@ -296,7 +298,7 @@ class Algorithm1:
         # Pi_jj weighs the bearings only with 'landmark_inflated' (StateStage._weights)
         covs = self.map.covariances[rows] if s.state_bearing_weight == "landmark_inflated" \
             else None
-        return self.map.means[rows], bearings, covs
+        return rows, bearings, covs
 
     def _window_state(self, record: TickRecord) -> np.ndarray:
         if self.settings.window_states == "smoothed":

@@ -166,7 +166,10 @@ class LandmarkStage:
         Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
         out = np.empty((Lp, 2))
         chunks = [c for group in groups for c in group]
-        for row, size, first, k in chunks:
+        # a share's landmarks are contiguous in the padded arrays (only its last chunk is
+        # padded): one copy per share and array
+        shares = [(g[0][0], g[0][2], sum(c[3] for c in g)) for g in groups]
+        for row, first, k in shares:
             a, e, f = row, row + k, first + k
             P0[a:e], PM[a:e] = p0[first:f], prior_mean[first:f]
             PI[a:e] = np.swapaxes(prior_info[first:f], 1, 2)       # column-major blocks
@@ -179,10 +182,9 @@ class LandmarkStage:
         else:
             self._pool.run_jobs([self._jobs(group, P0, PM, PI, Zc, YY, AA, Rc, out)
                                  for group in groups])
-        result = np.empty((L, 2))
-        for row, size, first, k in chunks:
-            result[first:first + k] = out[row:row + k]
-        return result
+        if len(shares) == 1 and shares[0][0] == 0:
+            return out[:L]
+        return np.concatenate([out[row:row + k] for row, _, k in shares])
 
     def _jobs(self, group, P0, PM, PI, Zc, YY, AA, Rc, out) -> list:
         """The compiled calls of one share: its runs of chunks of one size, each run one job

@@ -108,6 +108,9 @@ class StateStage:
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_state") if pool is None else pool
         self._inertial_H = {}
+        # S^T of a constant bearing weight, for the largest chunk: every chunk reads it
+        self._St_const = np.empty((BIG_CHUNK, 2, 2))
+        self._St_const[:] = self.S_vis.T
 
     def close(self):
         if self._own_pool:
@@ -136,9 +139,11 @@ class StateStage:
             self._inertial_H[W] = H
         return H
 
-    def solve(self, Z0, z_prior, P_prior, U, frames):
+    def solve(self, Z0, z_prior, P_prior, U, frames, means=None):
         """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll
         (n,2,2)); P_ll is read only with ``bearing_weight='landmark_inflated'`` (else None).
+        With ``means`` (the map's l_hat, (n_map, 2)) each frame's Lm is instead the map rows
+        of its landmarks, gathered straight into the chunks' layout (one copy, not two).
 
         Returns zeta* as (W, 3) and the cost at the last linearisation point.
         """
@@ -154,13 +159,18 @@ class StateStage:
         Lb = np.zeros((cap, 2))
         Yb = np.zeros((cap, 2))
         Ab = np.zeros(cap)
-        St = np.empty((cap, 2, 2))                         # S^T: column-major 2x2 blocks
         for (Lm, Y, _P), a, c in zip(frames, first, counts.tolist()):
-            Lb[a:a + c], Yb[a:a + c], Ab[a:a + c] = Lm, Y, 1.0
+            if means is None:
+                Lb[a:a + c] = Lm
+            else:
+                np.take(means, Lm, axis=0, out=Lb[a:a + c])
+            Yb[a:a + c], Ab[a:a + c] = Y, 1.0
         if self.bearing_weight != "landmark_inflated":
-            St[:] = self.S_vis.T
-        elif n:
+            St = None                       # every chunk reads the one constant S^T block
+        else:
+            St = np.empty((cap, 2, 2))                     # S^T: column-major 2x2 blocks
             St[:] = np.eye(2)
+        if St is not None and n:
             rows = np.concatenate([a + np.arange(c) for a, c in zip(first, counts.tolist())])
             t_of = np.repeat(np.arange(W), counts)
             St[rows] = np.swapaxes(self._weights(Z0[t_of], Lb[rows],
@@ -177,11 +187,12 @@ class StateStage:
         H0[:3, :3] += I_prior
         diag = np.arange(W)
         Z = np.array(Z0, dtype=float)
-        shares = self._shares(plan)
+        Zc = np.empty((W, 3))                   # the linearisation point the chunks read
+        jobs = self._jobs(self._shares(plan), plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
         cost = np.nan
         for _ in range(self.iterations):
-            Zc = np.ascontiguousarray(Z)
-            self._evaluate(shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+            Zc[:] = Z
+            self._evaluate(jobs, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
             # column-major 3x3 per chunk -> row-major per state
             blocks = (seg @ JtJ).reshape(W, 3, 3).transpose(0, 2, 1)
             g = seg @ Jtr
@@ -212,29 +223,24 @@ class StateStage:
         cuts.append(n)
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
-    def _evaluate(self, shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
-        """Each chunk's summed J^T J, J^T r and cost into row c of JtJ, Jtr, cost_c."""
-        if not self._native:                              # no compiler: CasADi's own call
-            for c, (t, r, size) in enumerate(plan):
-                rows = slice(r, r + size)
-                # C-order rows are the column-major layout of the mapped inputs
-                a, b, e = self._chunk[size](Zc[t], Lb[rows].ravel(), Yb[rows].ravel(),
-                                            Ab[rows], St[rows].ravel())
-                JtJ[c], Jtr[c], cost_c[c] = a.ravel(order="F"), b.ravel(), e.item()
-            return
-        if not plan:
-            return
-        z0, l0, y0, a0, s0 = (x.ctypes.data for x in (Zc, Lb, Yb, Ab, St))
+    def _jobs(self, shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
+        """Per share, the compiled calls of its chunks (``WorkerPool.run_jobs``): runs of one
+        chunk size, each one compiled loop over the chunks' input / output addresses. Built
+        once per solve: every iteration reads the same arrays (None without a compiler)."""
+        if not self._native or not plan:
+            return None
+        z0, l0, y0, a0 = (x.ctypes.data for x in (Zc, Lb, Yb, Ab))
         o0, o1, o2 = (x.ctypes.data for x in (JtJ, Jtr, cost_c))
         t, r, sizes = np.array(plan, dtype=np.int64).T       # per chunk: state, row, size
         c = np.arange(len(plan), dtype=np.int64)
         # addresses of each chunk's inputs and outputs (8-byte doubles, C order)
-        ins = np.stack([z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s0 + 32 * r], 1)
+        s_at = np.full(len(plan), self._St_const.ctypes.data, np.int64) if St is None \
+            else St.ctypes.data + 32 * r
+        ins = np.stack([z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s_at], 1)
         outs = np.stack([o0 + 72 * c, o1 + 24 * c, o2 + 8 * c], 1)
         size = sizes.tolist()
 
-        def jobs(share):
-            # runs of one chunk size, each one compiled loop (the GIL released for all)
+        def runs(share):
             out, a, end = [], share.start, share.stop
             while a < end:
                 b = a + 1
@@ -244,4 +250,18 @@ class StateStage:
                 a = b
             return out
 
-        self._pool.run_jobs([jobs(share) for share in shares])
+        return [runs(share) for share in shares]
+
+    def _evaluate(self, jobs, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
+        """Each chunk's summed J^T J, J^T r and cost into row c of JtJ, Jtr, cost_c."""
+        if not self._native:                              # no compiler: CasADi's own call
+            for c, (t, r, size) in enumerate(plan):
+                rows = slice(r, r + size)
+                # C-order rows are the column-major layout of the mapped inputs
+                S = self._St_const[:size] if St is None else St[rows]
+                a, b, e = self._chunk[size](Zc[t], Lb[rows].ravel(), Yb[rows].ravel(),
+                                            Ab[rows], S.ravel())
+                JtJ[c], Jtr[c], cost_c[c] = a.ravel(order="F"), b.ravel(), e.item()
+            return
+        if jobs:
+            self._pool.run_jobs(jobs)

@@ -1,8 +1,9 @@
 """The GIL-free per-landmark kernels equal numpy's stacked linear algebra, and do not depend on
 how a stack is split (what makes the parallel landmark work bit-identical)."""
 import numpy as np
+import pytest
 
-from bcmhe_ros.core.batched import inv2, left2, outer2, right, sqrtm_psd2, sym_positive_part2
+from bcmhe_ros.core.batched import inv2, inv2_lu, left2, outer2, right, sqrtm_psd2, sym_positive_part2
 
 RNG = np.random.default_rng(11)
 
@@ -18,6 +19,27 @@ def test_kernels_equal_numpy():
     np.testing.assert_allclose(left2(X, Y), X @ Y, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(outer2(Y, Z), Y @ np.swapaxes(Z, 1, 2), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(right(Y, P), Y @ P, rtol=1e-12, atol=1e-12)
+
+
+def test_inv2_lu_is_numpys_inverse_bit_for_bit():
+    """Algorithm 1's landmark priors use inv2_lu for np.linalg.inv (6x faster): the same bits,
+    zeros' signs included, on covariances, general matrices, ties of the pivot, zeros and
+    extreme scales; a singular block raises as numpy does."""
+    n = 20000
+    M = RNG.normal(size=(n, 2, 2))
+    P = M @ np.swapaxes(M, 1, 2) + 1e-3 * np.eye(2)
+    Z = M.copy()
+    Z[::4, 1, 0], Z[1::4, 0, 1], Z[2::4, 0, 0] = 0.0, -0.0, 0.0
+    Z[3::4, 0, 0] = -Z[3::4, 1, 0]                           # |a| = |c|: no row swap
+    for A in (P, M, Z, P * 1e-150, P * 1e150, np.diag([2.0, -3.0])[None], M[:0]):
+        got, ref = inv2_lu(A), np.linalg.inv(A)
+        assert got.shape == ref.shape
+        assert np.array_equal(got, ref) and np.array_equal(np.signbit(got), np.signbit(ref))
+    for singular in (np.zeros((1, 2, 2)), np.array([[[1.0, 2.0], [2.0, 4.0]]])):
+        with pytest.raises(np.linalg.LinAlgError):
+            np.linalg.inv(singular)
+        with pytest.raises(np.linalg.LinAlgError):
+            inv2_lu(singular)
 
 
 def test_rows_do_not_depend_on_the_split():

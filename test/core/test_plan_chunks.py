@@ -24,6 +24,8 @@ def test_every_landmark_once_in_order_and_padding_adds_up(L, workers):
     assert Lp == sum(size for _, size, _, _ in chunks)
     for (row, size, _, _), (nxt, *_) in zip(chunks, chunks[1:]):
         assert nxt == row + size                  # padded rows are contiguous, no overlap
+    for g in groups:                              # only a share's last chunk is padded, so
+        assert all(k == size for _, size, _, k in g[:-1])   # a share is one slice (solve)
 
 
 def test_one_share_below_the_parallel_threshold_else_one_per_worker():

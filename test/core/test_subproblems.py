@@ -135,6 +135,17 @@ def test_state_subproblem_chunks_are_bit_identical_over_workers_and_match_casadi
         assert np.array_equal(out[key][0], out[True, 1][0]) and out[key][1] == out[True, 1][1]
     np.testing.assert_allclose(out[False, 1][0], out[True, 1][0], rtol=0, atol=1e-12)
     assert np.abs(out[True, 1][0] - truth).max() < 0.01      # and it solved the window
+    # the landmarks as map rows (Algorithm 1's call): the same zeta*, bit for bit
+    means = rng.permutation(np.concatenate([f[0] for f in frames]))
+    where = {tuple(p): i for i, p in enumerate(means.tolist())}
+    by_rows = [(np.array([where[tuple(p)] for p in f[0].tolist()], np.int64), f[1], f[2])
+               for f in frames]
+    for compiled in (True, False):
+        stage = StateStage(3, np.eye(3) * 1e-5, np.eye(2) * 1e-3, compile_functions=compiled,
+                           workers=2)
+        got = stage.solve(Z0, truth[0], np.eye(3) * 1e-4, U, by_rows, means)
+        stage.close()
+        assert np.array_equal(got[0], out[compiled, 1][0]) and got[1] == out[compiled, 1][1]
 
 
 # n = 6: one padded chunk; 700: two chunks of 512, the last one padded (with 2 workers: over
