@@ -33,7 +33,9 @@ from .batched import inv2_lu
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
+from .measurements import checked_frame
 from .landmark_subproblem import LandmarkStage
+from .layout_kernels import LandmarkSources
 from .models import Models
 from .settings import EstimatorSettings
 from .state_subproblem import StateStage
@@ -101,7 +103,7 @@ class Algorithm1:
             raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = self._checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         P0 = np.diag(s.initial_pose_variance)
@@ -140,7 +142,7 @@ class Algorithm1:
         self._pool.wake()                 # threads spinning by the first parallel stage
         z_plus, P_plus = self.arrival.predict(prev.z_hat, prev.P_zz, W)
         k = self.k + 1
-        ids, Y = self._checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         timing = {}
         frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
@@ -174,19 +176,6 @@ class Algorithm1:
         self.close()
 
     # -- the steps of a tick ------------------------------------------------------------------
-    @staticmethod
-    def _checked_frame(ids, bearings):
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        Y = np.asarray(bearings, float).reshape(-1, 2)
-        if Y.shape[0] != ids.shape[0]:
-            raise ValueError(f"{ids.shape[0]} ids but {Y.shape[0]} bearings")
-        if np.unique(ids).size != ids.size:
-            raise ValueError("duplicate landmark ids in one bearing frame")
-        norms = np.linalg.norm(Y, axis=1) if Y.size else np.zeros(0)
-        if not np.all(np.isfinite(Y)) or np.any(norms < 1e-9):
-            raise ValueError("bearings must be finite, non-zero vectors")
-        return ids, Y
-
     def _admit_new_landmarks(self, k, z_plus, ids, Y):
         """Map rows of the frame; landmarks seen for the first time are initialised from their
         bearing at z^+_k. Returns the frame and l_hat of its landmarks before this tick."""
@@ -204,13 +193,15 @@ class Algorithm1:
         s = self.settings
         past = self.window.last(s.horizon)          # ticks k-N .. k-1 (fewer while k < N)
         Z = np.vstack([self._window_state(r) for r in past] + [z_plus])
-        problem = self._landmark_problem(frame, past) if frame.rows.size else None
+        in_c = self.landmark_stage.lays_out_in_c       # then each share lays out its own
+        problem = self._landmark_problem(frame, past) if frame.rows.size and not in_c \
+            else None
         moving = k >= s.horizon
         z_hat = z_plus
         timing["landmarks"] = timing["state"] = 0.0
         for _ in range(s.bcd_sweeps):
             t1 = time.perf_counter()
-            if problem is not None:
+            if frame.rows.size:
                 self._solve_landmarks(frame, past, Z, problem)
             t2 = time.perf_counter()
             timing["landmarks"] += t2 - t1
@@ -223,6 +214,17 @@ class Algorithm1:
 
     def _solve_landmarks(self, frame, past, Z, problem=None):
         """l_hat_k of the frame's landmarks: (P_k,l,j) over the window states Z (W, 3)."""
+        if self.landmark_stage.lays_out_in_c:      # the same inputs, laid out by the shares
+            rows = frame.rows
+            where = self._seen_places(rows)
+            try:
+                frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
+                sources = LandmarkSources(self.map, past[0] if past else None, where, frames)
+                self.landmark_stage.solve_rows(rows, self.map.means, sources, Z.T, self._Rinv)
+            finally:
+                where[rows] = -1                     # back to all -1 for the next tick
+            self.map.touch(rows)
+            return
         prior_mean, prior_info, Yw, Aw = problem or self._landmark_problem(frame, past)
         means = self.map.means
         means[frame.rows] = self.landmark_stage.solve(means[frame.rows], prior_mean, prior_info,
@@ -246,6 +248,14 @@ class Algorithm1:
         s = self.settings
         covs = self.map.covariances
         rows = frame.rows
+        state = fixed_pose_covariance is None and s.arrival_state_correction
+        if self.arrival.lays_out_in_c:             # the same, laid out by the shares in C
+            P_zz = self.arrival.correct_rows(z_plus, P_plus, rows, l_before, self.map.means,
+                                             covs, state)
+            self.map.touch(rows)
+            if fixed_pose_covariance is not None:
+                return fixed_pose_covariance
+            return P_zz if state else P_plus
         if rows.size:
             covs[rows] = self.arrival.correct_landmarks(z_plus, P_plus, l_before, covs[rows])
             self.map.touch(rows)
@@ -305,13 +315,18 @@ class Algorithm1:
             return self._smoothed.get(record.k, record.z_hat)
         return record.z_hat
 
+    def _seen_places(self, rows) -> np.ndarray:
+        """The scratch map row -> place among ``rows`` (-1 elsewhere); the caller sets the
+        rows back to -1."""
+        if self._where.size < len(self.map):         # grown by doubling: O(seen) per tick
+            self._where = np.full(max(2 * self._where.size, len(self.map)), -1, np.int64)
+        self._where[rows] = np.arange(rows.size)
+        return self._where
+
     def _window_measurements(self, rows, frames):
         """Bearings Y (L, W, 2) and association A (L, W) of the seen landmarks over the window."""
         L, W = rows.size, len(frames)
-        if self._where.size < len(self.map):         # grown by doubling: O(seen) per tick
-            self._where = np.full(max(2 * self._where.size, len(self.map)), -1, np.int64)
-        where = self._where
-        where[rows] = np.arange(L)
+        where = self._seen_places(rows)
         Yw = np.zeros((L, W, 2))
         Aw = np.zeros((L, W))
         lib = gil_free.library() if self.settings.compile_functions else None

@@ -47,6 +47,7 @@ from .conditional_prior import Attachments, cross_covariance
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
+from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .window_landmarks import LandmarkBlocks
@@ -149,7 +150,7 @@ class AnchoredMhe:
             raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = _checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         return self._tick(0, int(stamp_ns), z0, np.diag(s.initial_pose_variance), None, None,
@@ -176,7 +177,7 @@ class AnchoredMhe:
             raise ValueError("motion_links 'inertial' needs the inertial increment")
         t0 = time.perf_counter()
         self.blocks.wake()                # threads spinning by the first parallel block
-        ids, Y = _checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         prev = self.window[-1].z
         z_plus = prev + u if (u is not None and "wheels" not in self.links) \
@@ -726,16 +727,3 @@ def _conditional_factor(S, Spp, kk, Pk_inv):
         Sc = Spp - Spp[:, kk] @ Pk_inv @ Spp[kk, :]
         w_, V_ = np.linalg.eigh(_sym(Sc))
         return V_ * np.sqrt(np.maximum(w_, 0.0))
-
-
-def _checked_frame(ids, bearings):
-    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-    Y = np.asarray(bearings, float).reshape(-1, 2)
-    if Y.shape[0] != ids.shape[0]:
-        raise ValueError(f"{ids.shape[0]} ids but {Y.shape[0]} bearings")
-    if np.unique(ids).size != ids.size:
-        raise ValueError("duplicate landmark ids in one bearing frame")
-    norms = np.linalg.norm(Y, axis=1) if Y.size else np.zeros(0)
-    if not np.all(np.isfinite(Y)) or np.any(norms < 1e-9):
-        raise ValueError("bearings must be finite, non-zero vectors")
-    return ids, Y

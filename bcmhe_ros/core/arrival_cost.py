@@ -25,6 +25,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import Models, bearing
 from .worker_pool import WorkerPool
@@ -86,6 +87,7 @@ class ArrivalCost:
              state.map(f"state_information_{CHUNK}", "serial", CHUNK, [0, 1], [0])],
             compile_functions)
         self._native = isinstance(self._landmark, NativeFunction)
+        self._kernels = layout_kernels.kernels() if self._native else None
         self.workers = int(workers)
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_arrival") if pool is None else pool
@@ -132,6 +134,84 @@ class ArrivalCost:
         Pt[:n] = np.swapaxes(P_ll, 1, 2)
         Pt[n:] = np.eye(2)
         return Lp, Pt
+
+    @property
+    def lays_out_in_c(self) -> bool:
+        """Whether :meth:`correct_rows` can run (compiled corrections, ``layout_kernels``)."""
+        return self._kernels is not None
+
+    def correct_rows(self, z_plus, P_plus, rows, l_before, means, covs, state: bool = True):
+        """Steps 2 and 3 for the landmarks at map rows ``rows`` (n,), as
+        :meth:`correct_landmarks` then :meth:`correct_state` (at their corrected blocks and
+        ``means[rows]``) give them, bit for bit; each share of chunks lays out its rows,
+        corrects them and writes its Pi_jj,k into ``covs`` (the map's, updated in place) in C
+        (``core.layout_kernels``). Returns Pi_zz,k, or None without ``state``."""
+        n = rows.shape[0]
+        if n == 0:
+            return P_plus.copy() if state else None
+        for a, shape in ((means, (2,)), (covs, (2, 2))):
+            if not (a.dtype == np.float64 and a.flags.c_contiguous and a.shape[1:] == shape):
+                raise ValueError("means and covs must be the map's C-contiguous float arrays")
+        kn = self._kernels
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        l_before = np.ascontiguousarray(l_before, dtype=float)
+        n_chunks = -(-n // CHUNK)
+        n_pad = n_chunks * CHUNK
+        Lp, Pt, out = np.empty((n_pad, 2)), np.empty((n_pad, 2, 2)), np.empty((n_pad, 2, 2))
+        c = np.arange(n_chunks, dtype=np.int64)
+        count = np.minimum(CHUNK, n - CHUNK * c)
+        z = np.ascontiguousarray(z_plus, float)
+        Pp = np.ascontiguousarray(np.asarray(P_plus, float).T)
+        R = np.ascontiguousarray(self.R_vis.T)
+        lay = np.ascontiguousarray(np.stack([count, np.full(n_chunks, CHUNK),
+                                             np.full(n_chunks, covs.shape[0]),
+                                             np.zeros(n_chunks, np.int64)], 1))
+        at_rows = rows.ctypes.data + 8 * CHUNK * c
+        at_L, at_P, at_out = (x.ctypes.data + x.strides[0] * CHUNK * c for x in (Lp, Pt, out))
+        lay_in = np.stack([at_rows, lay.ctypes.data + 32 * c,
+                           l_before.ctypes.data + 16 * CHUNK * c,
+                           np.full(n_chunks, covs.ctypes.data, np.int64)], 1)
+        lay_out = np.stack([at_L, at_P], 1)
+        corr_in = np.stack([np.full(n_chunks, x.ctypes.data, np.int64) for x in (z, Pp, R)]
+                           + [at_L, at_P], 1)
+        corr_out = np.ascontiguousarray(at_out[:, None])
+        back = np.ascontiguousarray(np.stack([CHUNK * c, count, np.full(n_chunks, 4)], 1))
+        back_in = np.stack([np.full(n_chunks, rows.ctypes.data, np.int64),
+                            back.ctypes.data + 24 * c, at_out], 1)
+        back_out = np.full((n_chunks, 1), covs.ctypes.data, np.int64)
+        parts = [(kn.arrival_rows, lay_in, lay_out), (self._landmark, corr_in, corr_out),
+                 (kn.scatter_rows, back_in, back_out)]
+        if state:
+            # the state correction reads each chunk's corrected blocks (``out``: symmetric,
+            # so its column-major layout is itself; its padding rows are masked by A = 0)
+            # and l_hat_k of the rows from the map
+            L2 = np.empty((n_pad, 2))
+            A = np.zeros(n_pad)
+            A[:n] = 1.0
+            sums = np.empty((n_chunks, 3, 3))
+            lay2 = lay.copy()
+            lay2[:, 3] = 1
+            at_L2 = L2.ctypes.data + 16 * CHUNK * c
+            lay2_in = np.stack([at_rows, lay2.ctypes.data + 32 * c,
+                                np.full(n_chunks, means.ctypes.data, np.int64),
+                                np.zeros(n_chunks, np.int64)], 1)
+            lay2_out = np.stack([at_L2, np.zeros(n_chunks, np.int64)], 1)
+            st_in = np.stack([np.full(n_chunks, z.ctypes.data, np.int64),
+                              np.full(n_chunks, R.ctypes.data, np.int64),
+                              at_L2, at_out, A.ctypes.data + 8 * CHUNK * c], 1)
+            st_out = np.ascontiguousarray((sums.ctypes.data + 72 * c)[:, None])
+            parts += [(kn.arrival_rows, lay2_in, lay2_out), (self._state, st_in, st_out)]
+        if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
+            cuts = [0, n_chunks]
+        else:
+            step = -(-n_chunks // self.workers)
+            cuts = list(range(0, n_chunks, step)) + [n_chunks]
+        self._pool.run_jobs([[(f, np.ascontiguousarray(i[a:b]), np.ascontiguousarray(o[a:b]))
+                              for f, i, o in parts] for a, b in zip(cuts[:-1], cuts[1:])])
+        if not state:
+            return None
+        info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
+        return _sym(np.linalg.inv(_sym(info)))
 
     def predict(self, z_hat, P_zz, W):
         """z^+_k and Pi^+_zz,k from z_hat_{k-1}, Pi_zz,k-1 and the m wheel-speed samples W (m,2)."""

@@ -51,10 +51,10 @@ from typing import Optional
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from .algorithm import Algorithm1
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
+from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .window import TickRecord, Window
@@ -109,7 +109,7 @@ class BatchMhe:
             raise RuntimeError("start called twice")
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = Algorithm1._checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         z0 = np.asarray(s.initial_pose, float)
         Pi = np.diag(np.asarray(s.initial_pose_variance, float))
@@ -143,7 +143,7 @@ class BatchMhe:
         prev = self.window[-1]
         z_plus, Pi_plus = self._predict(prev.z_hat, self._Pi, W)
         k = self.k + 1
-        ids, Y = Algorithm1._checked_frame(ids, bearings)
+        ids, Y = checked_frame(ids, bearings)
         self._ranges = ranges_by_id(ids, ranges)
         rows, new, Pi_plus = self._admit(k, z_plus, ids, Y, Pi_plus)
         l_before = self.map.means[rows].copy()

@@ -23,6 +23,7 @@ from .anchored_mhe import AnchoredMhe
 from .batch_mhe import BatchMhe
 from .estimate import TickEstimate
 from .guard import EstimatorFault, estimate_is_sound, restore, snapshot
+from .measurements import has_duplicates
 from .settings import EstimatorSettings
 
 METHODS = {"anchored": AnchoredMhe, "bcd": Algorithm1, "batch": BatchMhe}
@@ -107,7 +108,7 @@ class BcdMhe:
             return f'{ids.shape[0]} ids but bearings of shape {Y.shape}'
         if ranges is not None and np.asarray(ranges).reshape(-1).shape[0] != ids.shape[0]:
             return f'{ids.shape[0]} ids but {np.asarray(ranges).size} ranges'
-        if np.unique(ids).size != ids.size:
+        if has_duplicates(ids):
             return 'duplicate landmark ids in one bearing frame'
         if not np.all(np.isfinite(Y)):
             return 'bearings must be finite'

@@ -13,6 +13,8 @@ This module never imports rclpy.
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from .id_index import IdIndex
@@ -27,13 +29,20 @@ class MapSnapshot:
     ``ids``, ``means`` and ``covariances`` are the whole map as arrays, assembled on first
     use (O(map), cached); ``gather(rows)`` reads rows without assembling it."""
 
-    __slots__ = ("n", "_chunks", "_full", "fresh")
+    __slots__ = ("n", "_chunks", "_full", "fresh", "chunk_addresses")
 
-    def __init__(self, n: int, chunks: tuple, fresh: np.ndarray):
+    def __init__(self, n: int, chunks: tuple, fresh: np.ndarray,
+                 chunk_addresses: Optional[np.ndarray] = None):
         self.n = n
-        self._chunks = chunks                 # per chunk: (ids, means, covariances), read-only
+        self._chunks = chunks                 # per chunk: (ids, means, covariances), never written
         self._full = None
         self.fresh = fresh                    # rows whose chunk was rebuilt for this snapshot
+        if chunk_addresses is None:
+            chunk_addresses = np.array([[c[1].ctypes.data, c[2].ctypes.data] for c in chunks],
+                                       dtype=np.int64).reshape(-1, 2)
+        self.chunk_addresses = chunk_addresses
+        """(chunks, 2) int64: the addresses of each chunk's means and covariances, for C
+        readers (``core.layout_kernels``); valid while the snapshot lives."""
 
     @classmethod
     def of_arrays(cls, ids, means, covariances) -> "MapSnapshot":
@@ -89,10 +98,11 @@ class MapSnapshot:
 
 
 def _frozen(*arrays):
-    out = tuple(np.array(a) for a in arrays)
-    for a in out:
-        a.flags.writeable = False
-    return out
+    """Copies that nothing writes: a snapshot's chunks never leave it (``ids``, ``means``
+    and ``covariances`` are read-only concatenations, ``gather`` returns copies), so they are
+    not flagged read-only one by one (the flag costs ~0.5 us per array, 30 us a tick at
+    1,000 seen)."""
+    return tuple(a.copy() for a in arrays)
 
 
 class LandmarkMap:
@@ -108,6 +118,7 @@ class LandmarkMap:
         self._born = np.zeros(0, dtype=np.int64)
         self._n = 0
         self._chunks: list = []               # the published chunks (MapSnapshot)
+        self._addresses = np.zeros((0, 2), np.int64)    # their means / covariances addresses
         self._dirty = np.zeros(0, bool)       # per chunk: rows changed since publishing
         self._stamp = np.zeros(0, np.int64)   # scratch of ``union``: all -1 between calls
 
@@ -179,10 +190,16 @@ class LandmarkMap:
                 self._chunks[c] = chunk
             else:
                 self._chunks.append(chunk)
+            if c >= self._addresses.shape[0]:
+                self._addresses = np.concatenate(
+                    [self._addresses, np.zeros((max(c + 1, 2 * self._addresses.shape[0])
+                                                - self._addresses.shape[0], 2), np.int64)])
+            self._addresses[c] = chunk[1].ctypes.data, chunk[2].ctypes.data
             fresh.append(np.arange(a, b))
         self._dirty[:] = False
         return MapSnapshot(n, tuple(self._chunks),
-                           np.concatenate(fresh) if fresh else np.zeros(0, np.int64))
+                           np.concatenate(fresh) if fresh else np.zeros(0, np.int64),
+                           self._addresses[:n_chunks].copy())
 
     def lookup(self, ids: np.ndarray) -> np.ndarray:
         """Rows of ``ids`` (M,), -1 for an id not in the map (nothing is added)."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import bearing
 from .worker_pool import WorkerPool
@@ -132,6 +133,8 @@ class LandmarkStage:
         self._mapped = dict(zip(self.sizes, NativeFunction.many(maps, compile_functions)))
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_landmark") if pool is None else pool
+        native = isinstance(self._mapped[self.sizes[0]], NativeFunction)
+        self._kernels = layout_kernels.kernels() if native else None
 
     def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
         """Solve L independent landmark subproblems over a window of W <= N+1 states.
@@ -142,38 +145,13 @@ class LandmarkStage:
         L = p0.shape[0]
         if L == 0:
             return np.zeros((0, 2))
-        W = self.window
-        w = Z.shape[1]
-        if w > W:
-            raise ValueError(f"window of {w} states, the solver was built for {W}")
-        if w < W:                          # pad the window: unseen slots at a copy of a state
-            Z = np.hstack([Z, np.repeat(Z[:, -1:], W - w, axis=1)])
-            Y = np.concatenate([Y, np.zeros((L, W - w, 2))], axis=1)
-            A = np.concatenate([A, np.zeros((L, W - w))], axis=1)
-        # chunk = (row in the padded arrays, padded size, first landmark, landmarks in it)
-        groups, Lp = plan_chunks(L, self.workers, self.sizes)
-        # Landmark-major C-order arrays: their memory is the column-major layout of the mapped
-        # inputs, so a chunk is a row slice handed to the compiled code without a copy.
-        # Padding rows: a unit prior and no measurement (trivial). Laid out here, before the
-        # workers start: their shares then run in C without the GIL.
-        P0 = np.zeros((Lp, 2))
-        PM = np.zeros((Lp, 2))
-        PI = np.empty((Lp, 2, 2))
-        PI[:] = np.eye(2)
-        YY = np.zeros((Lp, W, 2))
-        AA = np.zeros((Lp, W))
+        Z, (groups, P0, PM, PI, YY, AA) = self._window(Z), self.laid_out(p0, prior_mean,
+                                                                         prior_info, Y, A)
         Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)   # (W, 3): column-major 3xW
         Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
-        out = np.empty((Lp, 2))
+        out = np.empty((P0.shape[0], 2))
         chunks = [c for group in groups for c in group]
-        # a share's landmarks are contiguous in the padded arrays (only its last chunk is
-        # padded): one copy per share and array
         shares = [(g[0][0], g[0][2], sum(c[3] for c in g)) for g in groups]
-        for row, first, k in shares:
-            a, e, f = row, row + k, first + k
-            P0[a:e], PM[a:e] = p0[first:f], prior_mean[first:f]
-            PI[a:e] = np.swapaxes(prior_info[first:f], 1, 2)       # column-major blocks
-            YY[a:e], AA[a:e] = Y[first:f], A[first:f]
         if not isinstance(self._mapped[self.sizes[0]], NativeFunction):
             for row, size, first, k in chunks:             # no compiler: CasADi's own call
                 b = slice(row, row + size)
@@ -185,6 +163,90 @@ class LandmarkStage:
         if len(shares) == 1 and shares[0][0] == 0:
             return out[:L]
         return np.concatenate([out[row:row + k] for row, _, k in shares])
+
+    def _window(self, Z):
+        """Z (3, w) padded to the solver's window: unseen slots at a copy of the last state."""
+        W, w = self.window, Z.shape[1]
+        if w > W:
+            raise ValueError(f"window of {w} states, the solver was built for {W}")
+        return Z if w == W else np.hstack([Z, np.repeat(Z[:, -1:], W - w, axis=1)])
+
+    def laid_out(self, p0, prior_mean, prior_info, Y, A):
+        """The padded chunk arrays of :meth:`solve`'s inputs (numpy): (groups, P0, PM, PI,
+        YY, AA). Landmark-major C-order arrays: their memory is the column-major layout of
+        the mapped inputs, so a chunk is a row slice handed to the compiled code without a
+        copy. Padding rows: a unit prior and no measurement (trivial)."""
+        L, W = p0.shape[0], self.window
+        if Y.shape[1] < W:                 # window slots not seen (k < N)
+            Y = np.concatenate([Y, np.zeros((L, W - Y.shape[1], 2))], axis=1)
+            A = np.concatenate([A, np.zeros((L, W - A.shape[1]))], axis=1)
+        # chunk = (row in the padded arrays, padded size, first landmark, landmarks in it)
+        groups, Lp = plan_chunks(L, self.workers, self.sizes)
+        P0 = np.zeros((Lp, 2))
+        PM = np.zeros((Lp, 2))
+        PI = np.empty((Lp, 2, 2))
+        PI[:] = np.eye(2)
+        YY = np.zeros((Lp, W, 2))
+        AA = np.zeros((Lp, W))
+        # a share's landmarks are contiguous in the padded arrays (only its last chunk is
+        # padded): one copy per share and array
+        for g in groups:
+            a, first = g[0][0], g[0][2]
+            k = sum(c[3] for c in g)
+            e, f = a + k, first + k
+            P0[a:e], PM[a:e] = p0[first:f], prior_mean[first:f]
+            PI[a:e] = np.swapaxes(prior_info[first:f], 1, 2)       # column-major blocks
+            YY[a:e], AA[a:e] = Y[first:f], A[first:f]
+        return groups, P0, PM, PI, YY, AA
+
+    @property
+    def lays_out_in_c(self) -> bool:
+        """Whether :meth:`solve_rows` can run (compiled chunks and ``layout_kernels``)."""
+        return self._kernels is not None
+
+    def solve_rows(self, rows, means, sources, Z, Rinv, layout_only: bool = False):
+        """(P_k,l,j) of the landmarks at map rows ``rows`` (L,), each share laid out and
+        written back into ``means`` (the map's l_hat, updated in place) by its own thread in
+        C (``core.layout_kernels``): the same inputs and results as :meth:`solve`, bit for
+        bit. ``sources``: the int64 / double arrays the layout reads (``LandmarkSources``);
+        Z: (3, w) window states, w <= the solver's window. ``layout_only``: lay out, do not
+        solve, and return :meth:`laid_out`'s arrays (for tests)."""
+        L = rows.shape[0]
+        if L == 0:
+            return
+        W, Z = self.window, self._window(Z)
+        groups, Lp = plan_chunks(L, self.workers, self.sizes)
+        P0, PM, out = np.empty((Lp, 2)), np.empty((Lp, 2)), np.empty((Lp, 2))
+        PI, YY, AA = np.empty((Lp, 2, 2)), np.empty((Lp, W, 2)), np.empty((Lp, W))
+        Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)
+        Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        kn = self._kernels
+        params, tables = [], []              # alive until run_jobs returns
+        shares = []
+        for group in groups:
+            row, first = group[0][0], group[0][2]
+            k = sum(c[3] for c in group)
+            padded = sum(c[1] for c in group)
+            par = sources.params(first, k, padded, W)
+            back = np.array([first, k, 2], dtype=np.int64)
+            at = [x.ctypes.data + x.strides[0] * row for x in (P0, PM, PI, YY, AA, out)]
+            lay_in = np.array([[rows.ctypes.data, par.ctypes.data] + sources.addresses()],
+                              dtype=np.int64)
+            lay_out = np.array([at[:5]], dtype=np.int64)
+            wb_in = np.array([[rows.ctypes.data, back.ctypes.data, at[5]]], dtype=np.int64)
+            wb_out = np.array([[means.ctypes.data]], dtype=np.int64)
+            params += [par, back]
+            tables += [lay_in, lay_out, wb_in, wb_out]
+            shares.append([(kn.landmark_inputs, lay_in, lay_out)] + ([] if layout_only else
+                          self._jobs(group, P0, PM, PI, Zc, YY, AA, Rc, out)
+                          + [(kn.scatter_rows, wb_in, wb_out)]))
+        if not (means.flags.c_contiguous and means.dtype == np.float64
+                and means.shape[1:] == (2,)):
+            raise ValueError("means must be a C-contiguous (n, 2) float array")
+        self._pool.run_jobs(shares)
+        if layout_only:
+            return groups, P0, PM, PI, YY, AA
 
     def _jobs(self, group, P0, PM, PI, Zc, YY, AA, Rc, out) -> list:
         """The compiled calls of one share: its runs of chunks of one size, each run one job

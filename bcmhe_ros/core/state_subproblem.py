@@ -14,6 +14,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import bearing
 from .worker_pool import WorkerPool
@@ -108,6 +109,7 @@ class StateStage:
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_state") if pool is None else pool
         self._inertial_H = {}
+        self._kernels = layout_kernels.kernels() if self._native else None
         # S^T of a constant bearing weight, for the largest chunk: every chunk reads it
         self._St_const = np.empty((BIG_CHUNK, 2, 2))
         self._St_const[:] = self.S_vis.T
@@ -156,15 +158,19 @@ class StateStage:
         state_of = np.array([c[0] for c in plan], dtype=np.int64)
         first = [next((r for t, r, _ in plan if t == s), 0) for s in range(W)]
         cap = plan[-1][1] + plan[-1][2] if plan else 0
-        Lb = np.zeros((cap, 2))
-        Yb = np.zeros((cap, 2))
-        Ab = np.zeros(cap)
-        for (Lm, Y, _P), a, c in zip(frames, first, counts.tolist()):
-            if means is None:
-                Lb[a:a + c] = Lm
-            else:
-                np.take(means, Lm, axis=0, out=Lb[a:a + c])
-            Yb[a:a + c], Ab[a:a + c] = Y, 1.0
+        # constant weights and l_hat from the map: each share lays out its own chunks in C
+        in_c = self._kernels is not None and means is not None \
+            and self.bearing_weight != "landmark_inflated"
+        if in_c:
+            Lb, Yb, Ab = np.empty((cap, 2)), np.empty((cap, 2)), np.empty(cap)
+        else:
+            Lb, Yb, Ab = np.zeros((cap, 2)), np.zeros((cap, 2)), np.zeros(cap)
+            for (Lm, Y, _P), a, c in zip(frames, first, counts.tolist()):
+                if means is None:
+                    Lb[a:a + c] = Lm
+                else:
+                    np.take(means, Lm, axis=0, out=Lb[a:a + c])
+                Yb[a:a + c], Ab[a:a + c] = Y, 1.0
         if self.bearing_weight != "landmark_inflated":
             St = None                       # every chunk reads the one constant S^T block
         else:
@@ -188,11 +194,17 @@ class StateStage:
         diag = np.arange(W)
         Z = np.array(Z0, dtype=float)
         Zc = np.empty((W, 3))                   # the linearisation point the chunks read
-        jobs = self._jobs(self._shares(plan), plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+        shares = self._shares(plan)
+        jobs = self._jobs(shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+        first_jobs = jobs
+        if in_c and plan:
+            layout, _alive = self._layout_jobs(shares, plan, first, frames, means, Lb, Yb, Ab)
+            first_jobs = [lay + run for lay, run in zip(layout, jobs)]
         cost = np.nan
-        for _ in range(self.iterations):
+        for it in range(self.iterations):
             Zc[:] = Z
-            self._evaluate(jobs, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+            self._evaluate(first_jobs if it == 0 else jobs, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr,
+                           cost_c)
             # column-major 3x3 per chunk -> row-major per state
             blocks = (seg @ JtJ).reshape(W, 3, 3).transpose(0, 2, 1)
             g = seg @ Jtr
@@ -222,6 +234,32 @@ class StateStage:
             cuts.append(next((i for i, c in enumerate(plan) if c[1] >= target), n))
         cuts.append(n)
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+    def _layout_jobs(self, shares, plan, first, frames, means, Lb, Yb, Ab):
+        """Per share, one ``layout_kernels.state_rows`` job over its chunks: l_hat of each
+        chunk's map rows, its bearings and association into Lb, Yb, Ab (padding zeroed), so
+        the layout runs in parallel before the share's first evaluation. Returns (jobs, the
+        arrays the jobs read, to keep alive)."""
+        rows = [np.ascontiguousarray(f[0], dtype=np.int64) for f in frames]
+        ys = [np.ascontiguousarray(f[1], dtype=float) for f in frames]
+        if any(y.shape != (a.size, 2) for a, y in zip(rows, ys)):
+            raise ValueError("a window frame's rows and bearings differ in number")
+        if not (means.dtype == np.float64 and means.flags.c_contiguous):
+            raise ValueError("means must be a C-contiguous float array")
+        t, r, size = np.array(plan, dtype=np.int64).T
+        j0 = r - np.array(first, dtype=np.int64)[t]          # first row within its frame
+        n = np.array([a.size for a in rows], dtype=np.int64)[t]
+        par = np.stack([np.minimum(size, n - j0), size, np.full(t.size, means.shape[0])], 1)
+        par = np.ascontiguousarray(par)
+        rows_at = np.array([a.ctypes.data for a in rows], np.int64)[t] + 8 * j0
+        y_at = np.array([y.ctypes.data for y in ys], np.int64)[t] + 16 * j0
+        ins = np.stack([rows_at, par.ctypes.data + 24 * np.arange(t.size),
+                        np.full(t.size, means.ctypes.data, np.int64), y_at], 1)
+        outs = np.stack([Lb.ctypes.data + 16 * r, Yb.ctypes.data + 16 * r,
+                         Ab.ctypes.data + 8 * r], 1)
+        kernel = self._kernels.state_rows
+        jobs = [[(kernel, ins[sh.start:sh.stop], outs[sh.start:sh.stop])] for sh in shares]
+        return jobs, (rows, ys, par, ins, outs)
 
     def _jobs(self, shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
         """Per share, the compiled calls of its chunks (``WorkerPool.run_jobs``): runs of one

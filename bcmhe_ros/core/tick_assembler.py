@@ -79,7 +79,7 @@ from .angles import rotate_bearings
 from .estimate import TickEstimate
 from .estimator import BcdMhe
 from .guard import EstimatorFault
-from .measurements import BearingFrame, InertialDelta, WheelSpeeds
+from .measurements import BearingFrame, InertialDelta, WheelSpeeds, has_duplicates
 from .settings import EstimatorSettings
 
 STREAMS = ('wheel_speeds', 'inertial', 'bearings')
@@ -410,8 +410,11 @@ class TickAssembler:
         """(ids, Y, R) of the points kept (R, the ranges, None if the frame has none)."""
         keep = np.ones(ids.size, dtype=bool)
         if ids.size:
-            uniq, counts = np.unique(ids, return_counts=True)
-            dup = np.isin(ids, uniq[counts > 1])
+            if has_duplicates(ids):
+                uniq, counts = np.unique(ids, return_counts=True)
+                dup = np.isin(ids, uniq[counts > 1])
+            else:
+                dup = np.zeros(ids.size, dtype=bool)
             finite = np.all(np.isfinite(Y), axis=1)
             with np.errstate(invalid='ignore', over='ignore'):
                 zero = finite & (np.linalg.norm(np.where(finite[:, None], Y, 1.0), axis=1)

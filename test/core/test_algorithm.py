@@ -40,6 +40,11 @@ def spied_run(settings, n_ticks=3 * N, seed=2):
     cfg = load_scenario('circle', {'duration': 10.0})
     ticks = Simulator(cfg, seed=seed).run()[:n_ticks]
     est = Algorithm1(settings)
+    # the landmark stage's and the arrival cost's inputs as numpy lays them out
+    # (LandmarkStage.solve, ArrivalCost.correct_*), spied on here; the C layouts of the same
+    # inputs are tested equal in test_layout_kernels.py
+    est.landmark_stage._kernels = None
+    est.arrival._kernels = None
     spies = {name: Spy(est.landmark_stage, 'solve') if name == 'landmarks' else
              Spy(est.state_stage, 'solve') if name == 'states' else Spy(est.arrival, name)
              for name in ('landmarks', 'states', 'predict', 'correct_landmarks',
