@@ -158,49 +158,42 @@ class ArrivalCost:
         n_chunks = -(-n // CHUNK)
         n_pad = n_chunks * CHUNK
         Lp, Pt, out = np.empty((n_pad, 2)), np.empty((n_pad, 2, 2)), np.empty((n_pad, 2, 2))
-        c = np.arange(n_chunks, dtype=np.int64)
-        count = np.minimum(CHUNK, n - CHUNK * c)
+        L2, A = np.empty((n_pad, 2)), np.zeros(n_pad)
+        A[:n] = 1.0
+        sums = np.empty((n_chunks, 3, 3))
         z = np.ascontiguousarray(z_plus, float)
         Pp = np.ascontiguousarray(np.asarray(P_plus, float).T)
         R = np.ascontiguousarray(self.R_vis.T)
-        lay = np.ascontiguousarray(np.stack([count, np.full(n_chunks, CHUNK),
-                                             np.full(n_chunks, covs.shape[0]),
-                                             np.zeros(n_chunks, np.int64)], 1))
-        at_rows = rows.ctypes.data + 8 * CHUNK * c
-        at_L, at_P, at_out = (x.ctypes.data + x.strides[0] * CHUNK * c for x in (Lp, Pt, out))
-        lay_in = np.stack([at_rows, lay.ctypes.data + 32 * c,
-                           l_before.ctypes.data + 16 * CHUNK * c,
-                           np.full(n_chunks, covs.ctypes.data, np.int64)], 1)
-        lay_out = np.stack([at_L, at_P], 1)
-        corr_in = np.stack([np.full(n_chunks, x.ctypes.data, np.int64) for x in (z, Pp, R)]
-                           + [at_L, at_P], 1)
-        corr_out = np.ascontiguousarray(at_out[:, None])
-        back = np.ascontiguousarray(np.stack([CHUNK * c, count, np.full(n_chunks, 4)], 1))
-        back_in = np.stack([np.full(n_chunks, rows.ctypes.data, np.int64),
-                            back.ctypes.data + 24 * c, at_out], 1)
-        back_out = np.full((n_chunks, 1), covs.ctypes.data, np.int64)
-        parts = [(kn.arrival_rows, lay_in, lay_out), (self._landmark, corr_in, corr_out),
-                 (kn.scatter_rows, back_in, back_out)]
+        n_map = covs.shape[0]
+        # per chunk: the kernels' parameters (arrival_rows from l_before, from the map's
+        # l_hat; scatter_rows), then the address tables of its five calls (a few chunks: lists)
+        par = np.array([[min(CHUNK, n - CHUNK * c), CHUNK, n_map, 0,
+                         min(CHUNK, n - CHUNK * c), CHUNK, n_map, 1,
+                         CHUNK * c, min(CHUNK, n - CHUNK * c), 4] for c in range(n_chunks)],
+                       dtype=np.int64)
+        ad = [x.ctypes.data for x in (rows, l_before, covs, means, Lp, Pt, out, L2, A, sums,
+                                      z, Pp, R, par)]
+        rows_a, lb_a, covs_a, means_a, Lp_a, Pt_a, out_a, L2_a, A_a, sums_a, z_a, Pp_a, R_a, \
+            par_a = ad
+        tables = [[] for _ in range(10)]
+        for c in range(n_chunks):
+            o2, o4, pc = 16 * CHUNK * c, 32 * CHUNK * c, par_a + 88 * c
+            for t, row in zip(tables, (
+                    [rows_a + 8 * CHUNK * c, pc, lb_a + o2, covs_a], [Lp_a + o2, Pt_a + o4],
+                    [z_a, Pp_a, R_a, Lp_a + o2, Pt_a + o4], [out_a + o4],
+                    [rows_a, pc + 64, out_a + o4], [covs_a],
+                    [rows_a + 8 * CHUNK * c, pc + 32, means_a, 0], [L2_a + o2, 0],
+                    [z_a, R_a, L2_a + o2, out_a + o4, A_a + 8 * CHUNK * c],
+                    [sums_a + 72 * c])):
+                t.append(row)
+        kernels = [kn.arrival_rows, self._landmark, kn.scatter_rows]
         if state:
             # the state correction reads each chunk's corrected blocks (``out``: symmetric,
             # so its column-major layout is itself; its padding rows are masked by A = 0)
             # and l_hat_k of the rows from the map
-            L2 = np.empty((n_pad, 2))
-            A = np.zeros(n_pad)
-            A[:n] = 1.0
-            sums = np.empty((n_chunks, 3, 3))
-            lay2 = lay.copy()
-            lay2[:, 3] = 1
-            at_L2 = L2.ctypes.data + 16 * CHUNK * c
-            lay2_in = np.stack([at_rows, lay2.ctypes.data + 32 * c,
-                                np.full(n_chunks, means.ctypes.data, np.int64),
-                                np.zeros(n_chunks, np.int64)], 1)
-            lay2_out = np.stack([at_L2, np.zeros(n_chunks, np.int64)], 1)
-            st_in = np.stack([np.full(n_chunks, z.ctypes.data, np.int64),
-                              np.full(n_chunks, R.ctypes.data, np.int64),
-                              at_L2, at_out, A.ctypes.data + 8 * CHUNK * c], 1)
-            st_out = np.ascontiguousarray((sums.ctypes.data + 72 * c)[:, None])
-            parts += [(kn.arrival_rows, lay2_in, lay2_out), (self._state, st_in, st_out)]
+            kernels += [kn.arrival_rows, self._state]
+        tables = [np.array(t, dtype=np.int64) for t in tables[:2 * len(kernels)]]
+        parts = [(f, tables[2 * i], tables[2 * i + 1]) for i, f in enumerate(kernels)]
         if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
             cuts = [0, n_chunks]
         else:
