@@ -7,12 +7,14 @@ This module never imports rclpy.
 """
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
-from typing import Callable, Optional
+import threading
+from typing import Any, Callable, Optional
 
 CC_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 """Flags of the C compiler. -ffp-contract=off: no fused multiply-add, so the compiled code
@@ -66,3 +68,17 @@ def compile_c_source(name: str, source: str) -> Optional[str]:
         return path
 
     return cached_build(name, key, write, cc)
+
+
+_lock = threading.RLock()         # re-entrant: a binding may load another library
+_loaded: dict = {}
+
+
+def load_once(name: str, source: str, bind: Callable[[ctypes.CDLL], Any]) -> Any:
+    """``bind(the loaded shared object)`` of the C ``source``, built, loaded and bound once
+    per process and ``name``; None (also on later calls) when no C compiler works."""
+    with _lock:
+        if name not in _loaded:
+            so = compile_c_source(name, source)
+            _loaded[name] = bind(ctypes.CDLL(so)) if so is not None else None
+        return _loaded[name]

@@ -27,11 +27,10 @@ their uncompiled paths). This module never imports rclpy.
 from __future__ import annotations
 
 import ctypes
-import threading
 from types import SimpleNamespace
 from typing import Optional
 
-from .c_compiler import compile_c_source
+from .c_compiler import load_once
 
 POSTED, DONE, KIND, N_JOBS, CODE, JOBS = range(6)
 """Words of a control block: tasks posted (caller), tasks finished (pool thread), the kind of
@@ -152,30 +151,22 @@ int64_t bcmhe_worker(int64_t *ctl, int64_t seen, int64_t spin_ns) {
 }
 """
 
-_lock = threading.Lock()
-_loaded: dict = {}
+def _bind(c) -> SimpleNamespace:
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    spec = {"bcmhe_call_many": (ctypes.c_int, [ptr, i64, i64, i64] + [ptr] * 6),
+            "bcmhe_wait_while": (i64, [ptr, i64, i64]),
+            "bcmhe_store": (None, [ptr, i64]),
+            "bcmhe_worker": (i64, [ptr, i64, i64]),
+            "bcmhe_window_bearings": (i64, [ptr, i64, i64] + [ptr] * 5)}
+    fns = {}
+    for name, (restype, argtypes) in spec.items():
+        f = fns[name[len("bcmhe_"):]] = getattr(c, name)
+        f.restype, f.argtypes = restype, argtypes
+    return SimpleNamespace(**fns)
 
 
 def library() -> Optional[SimpleNamespace]:
     """The compiled helpers (``call_many``, ``wait_while``, ``store``, ``worker``,
-    ``window_bearings``: ctypes functions taking addresses as ints), or None when no C compiler works. Built and loaded
-    once per process."""
-    with _lock:
-        if "lib" not in _loaded:
-            so = compile_c_source("bcmhe_gil_free", SOURCE)
-            lib = None
-            if so is not None:
-                c = ctypes.CDLL(so)
-                i64, ptr = ctypes.c_int64, ctypes.c_void_p
-                spec = {"bcmhe_call_many": (ctypes.c_int, [ptr, i64, i64, i64] + [ptr] * 6),
-                        "bcmhe_wait_while": (i64, [ptr, i64, i64]),
-                        "bcmhe_store": (None, [ptr, i64]),
-                        "bcmhe_worker": (i64, [ptr, i64, i64]),
-                        "bcmhe_window_bearings": (i64, [ptr, i64, i64] + [ptr] * 5)}
-                fns = {}
-                for name, (restype, argtypes) in spec.items():
-                    f = fns[name[len("bcmhe_"):]] = getattr(c, name)
-                    f.restype, f.argtypes = restype, argtypes
-                lib = SimpleNamespace(**fns)
-            _loaded["lib"] = lib
-        return _loaded["lib"]
+    ``window_bearings``: ctypes functions taking addresses as ints), or None when no C
+    compiler works. Built and loaded once per process."""
+    return load_once("bcmhe_gil_free", SOURCE, _bind)

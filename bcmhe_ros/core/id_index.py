@@ -19,12 +19,11 @@ This module never imports rclpy.
 from __future__ import annotations
 
 import ctypes
-import threading
 from typing import Optional
 
 import numpy as np
 
-from .c_compiler import compile_c_source
+from .c_compiler import load_once
 
 SOURCE = r"""
 #include <stdint.h>
@@ -81,27 +80,20 @@ void bcmhe_id_remove_last(const int64_t *keys, int64_t *rows, int64_t bits,
 MIN_BITS = 6
 """The smallest table: 64 slots."""
 
-_lock = threading.Lock()
-_loaded: dict = {}
+def _bind(lib):
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    for name, restype, argtypes in (
+            ("bcmhe_id_lookup", None, [ptr, ptr, i64, ptr, i64, ptr]),
+            ("bcmhe_id_admit", i64, [ptr, ptr, i64, ptr, i64, i64, ptr, ptr]),
+            ("bcmhe_id_remove_last", None, [ptr, ptr, i64, ptr, i64])):
+        f = getattr(lib, name)
+        f.restype, f.argtypes = restype, argtypes
+    return lib
 
 
 def library():
     """The compiled functions (ctypes), or None when no C compiler works. Built once."""
-    with _lock:
-        if "lib" not in _loaded:
-            so = compile_c_source("bcmhe_id_index", SOURCE)
-            lib = None
-            if so is not None:
-                lib = ctypes.CDLL(so)
-                i64, ptr = ctypes.c_int64, ctypes.c_void_p
-                for name, restype, argtypes in (
-                        ("bcmhe_id_lookup", None, [ptr, ptr, i64, ptr, i64, ptr]),
-                        ("bcmhe_id_admit", i64, [ptr, ptr, i64, ptr, i64, i64, ptr, ptr]),
-                        ("bcmhe_id_remove_last", None, [ptr, ptr, i64, ptr, i64])):
-                    f = getattr(lib, name)
-                    f.restype, f.argtypes = restype, argtypes
-            _loaded["lib"] = lib
-        return _loaded["lib"]
+    return load_once("bcmhe_id_index", SOURCE, _bind)
 
 
 def _ids_of(ids) -> np.ndarray:

@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 
 from . import gil_free
-from .c_compiler import compile_c_source
+from .c_compiler import load_once
 from .landmark_map import CHUNK
 
 SOURCE = r"""
@@ -288,30 +288,17 @@ class Kernel:
                 *(ctypes.addressof(a) for a in arrays))
 
 
-_lock = threading.Lock()
-_loaded: dict = {}
+def _bind(lib) -> SimpleNamespace:
+    return SimpleNamespace(landmark_inputs=Kernel(lib, "bcmhe_landmark_inputs", 12, 5),
+                           scatter_rows=Kernel(lib, "bcmhe_scatter_rows", 3, 1),
+                           state_rows=Kernel(lib, "bcmhe_state_rows", 4, 3),
+                           arrival_rows=Kernel(lib, "bcmhe_arrival_rows", 4, 2), lib=lib)
 
 
 def kernels() -> Optional[SimpleNamespace]:
     """``landmark_inputs``, ``scatter_rows``, ``state_rows``, ``arrival_rows``
     (:class:`Kernel`), or None without a C compiler (or without ``gil_free``'s helpers, which
     run them). Built once per process."""
-    with _lock:
-        if "k" not in _loaded:
-            so = compile_c_source("bcmhe_layout_kernels", SOURCE) \
-                if gil_free.library() is not None else None
-            k = None
-            if so is not None:
-                lib = ctypes.CDLL(so)
-                k = SimpleNamespace(landmark_inputs=Kernel(lib, "bcmhe_landmark_inputs", 12, 5),
-                                    scatter_rows=Kernel(lib, "bcmhe_scatter_rows", 3, 1),
-                                    state_rows=Kernel(lib, "bcmhe_state_rows", 4, 3),
-                                    arrival_rows=Kernel(lib, "bcmhe_arrival_rows", 4, 2),
-                                    lib=lib)
-            _loaded["k"] = k
-        return _loaded["k"]
-
-
-def addresses(arrays) -> np.ndarray:
-    """(1, n) int64 table of the arrays' data addresses (one call of a kernel)."""
-    return np.array([[a.ctypes.data for a in arrays]], dtype=np.int64)
+    if gil_free.library() is None:
+        return None
+    return load_once("bcmhe_layout_kernels", SOURCE, _bind)
