@@ -147,17 +147,10 @@ class Algorithm1:
         timing = {}
         frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
         timing["bookkeeping"] = time.perf_counter() - t0
+        z_hat = self._block_coordinate_sweeps(k, frame, z_plus, u, timing)
         t3 = time.perf_counter()
-        corr = self._riding_correction(k, frame, z_plus, P_plus, l_before)
-        t_corr = time.perf_counter() - t3
-        z_hat = self._block_coordinate_sweeps(k, frame, z_plus, u, timing, corr)
-        t3 = time.perf_counter()
-        if corr is None:
-            P_zz = self._update_arrival_cost(frame, z_plus, P_plus, l_before)
-        else:                         # its chunks ran inside the two subproblems' stages
-            self.map.touch(frame.rows)
-            P_zz = corr.covariance() if self.settings.arrival_state_correction else P_plus
-        timing["arrival_cost"] = time.perf_counter() - t3 + t_corr
+        P_zz = self._update_arrival_cost(frame, z_plus, P_plus, l_before)
+        timing["arrival_cost"] = time.perf_counter() - t3
         return self._push_window(k, int(stamp_ns), frame, z_hat, P_zz, u, timing, t0)
 
     def odometry_increment(self, wheel_speeds) -> np.ndarray:
@@ -193,24 +186,7 @@ class Algorithm1:
             self.map.initialise(rows[new], lm, Pm)
         return _Frame(ids, Y, rows, new), self.map.means[rows].copy()
 
-    def _riding_correction(self, k, frame, z_plus, P_plus, l_before):
-        """The arrival cost's corrections of tick k as jobs that ride along the subproblems'
-        parallel stages (``ArrivalCost.prepare``), or None to run them after (their own
-        stage). They can ride when every stage runs in C, one sweep is done and the state
-        subproblem does not read Pi_jj: the landmark corrections read l_before and Pi_jj,
-        which the landmark subproblems do not change, and write Pi_jj; the state correction
-        reads the solved l_hat_k and the corrected Pi_jj. The results are the same bit for
-        bit: one fork-join fewer per tick, and work for the lighter shares."""
-        s = self.settings
-        if not (frame.rows.size and k >= s.horizon and s.bcd_sweeps == 1
-                and s.state_bearing_weight != "landmark_inflated"
-                and self.arrival.lays_out_in_c and self.landmark_stage.lays_out_in_c
-                and self.state_stage.lays_out_in_c):
-            return None
-        return self.arrival.prepare(z_plus, P_plus, frame.rows, l_before, self.map.means,
-                                    self.map.covariances)
-
-    def _block_coordinate_sweeps(self, k, frame, z_plus, u, timing, corr=None) -> np.ndarray:
+    def _block_coordinate_sweeps(self, k, frame, z_plus, u, timing) -> np.ndarray:
         """(P_k,l,j) for the landmarks seen at k, then (P_k,z) at l_hat_k (moving phase only),
         ``bcd_sweeps`` times; the paper does one sweep, more re-solve both blocks, the
         landmarks at the new window zeta*. Returns z_hat_k."""
@@ -226,30 +202,25 @@ class Algorithm1:
         for _ in range(s.bcd_sweeps):
             t1 = time.perf_counter()
             if frame.rows.size:
-                self._solve_landmarks(frame, past, Z, problem,
-                                      corr.landmark_shares if corr else None)
+                self._solve_landmarks(frame, past, Z, problem)
             t2 = time.perf_counter()
             timing["landmarks"] += t2 - t1
             if not moving:
                 break
-            Z = self._solve_states(k, frame, past, Z, u,
-                                   corr.state_shares if corr and
-                                   self.settings.arrival_state_correction else None)
+            Z = self._solve_states(k, frame, past, Z, u)
             z_hat = Z[-1]
             timing["state"] += time.perf_counter() - t2
         return z_hat
 
-    def _solve_landmarks(self, frame, past, Z, problem=None, extra=None):
-        """l_hat_k of the frame's landmarks: (P_k,l,j) over the window states Z (W, 3);
-        ``extra``: jobs riding along (``LandmarkStage.solve_rows``)."""
+    def _solve_landmarks(self, frame, past, Z, problem=None):
+        """l_hat_k of the frame's landmarks: (P_k,l,j) over the window states Z (W, 3)."""
         if self.landmark_stage.lays_out_in_c:      # the same inputs, laid out by the shares
             rows = frame.rows
             where = self._seen_places(rows)
             try:
                 frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
                 sources = LandmarkSources(self.map, past[0] if past else None, where, frames)
-                self.landmark_stage.solve_rows(rows, self.map.means, sources, Z.T, self._Rinv,
-                                               extra=extra)
+                self.landmark_stage.solve_rows(rows, self.map.means, sources, Z.T, self._Rinv)
             finally:
                 where[rows] = -1                     # back to all -1 for the next tick
             self.map.touch(rows)
@@ -260,15 +231,13 @@ class Algorithm1:
                                                       Z.T, Yw, Aw, self._Rinv)
         self.map.touch(frame.rows)
 
-    def _solve_states(self, k, frame, past, Z, u, extra=None) -> np.ndarray:
-        """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z; ``extra``: jobs riding
-        along (``StateStage.solve``)."""
+    def _solve_states(self, k, frame, past, Z, u) -> np.ndarray:
+        """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z."""
         start = past[0]
         U = np.vstack([r.u_in for r in past[1:]] + [u])
         frames = [self._state_frame(r.seen, r.bearings, k) for r in past] + \
             [self._state_frame(frame.rows, frame.bearings, k)]
-        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames, self.map.means,
-                                      extra)
+        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames, self.map.means)
         if self.settings.window_states == "smoothed":
             self._smoothed = {start.k + i: Z[i] for i in range(Z.shape[0])}
         return Z

@@ -146,26 +146,65 @@ class ArrivalCost:
         ``means[rows]``) give them, bit for bit; each share of chunks lays out its rows,
         corrects them and writes its Pi_jj,k into ``covs`` (the map's, updated in place) in C
         (``core.layout_kernels``). Returns Pi_zz,k, or None without ``state``."""
-        if rows.shape[0] == 0:
+        n = rows.shape[0]
+        if n == 0:
             return P_plus.copy() if state else None
-        corr = self.prepare(z_plus, P_plus, rows, l_before, means, covs)
-        n = 1 if not self._pool.parallel or corr.n_chunks < PARALLEL_MIN_CHUNKS \
-            else min(self.workers, corr.n_chunks)
-        lm = corr.landmark_shares(n)
-        self._pool.run_jobs([a + b for a, b in zip(lm, corr.state_shares(n))] if state
-                            else lm)
-        return corr.covariance() if state else None
-
-    def prepare(self, z_plus, P_plus, rows, l_before, means, covs) -> "Correction":
-        """The corrections of the landmarks at map rows ``rows`` (n >= 1) as jobs for the
-        worker pool (:class:`Correction`), so that Algorithm 1 can run them inside its other
-        stages' parallel regions: the landmark corrections read only l_before and the map's
-        Pi_jj (not the tick's solves), the state correction the solved l_hat_k."""
         for a, shape in ((means, (2,)), (covs, (2, 2))):
             if not (a.dtype == np.float64 and a.flags.c_contiguous and a.shape[1:] == shape):
                 raise ValueError("means and covs must be the map's C-contiguous float arrays")
-        return Correction(self, z_plus, P_plus, np.ascontiguousarray(rows, dtype=np.int64),
-                          np.ascontiguousarray(l_before, dtype=float), means, covs)
+        kn = self._kernels
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        l_before = np.ascontiguousarray(l_before, dtype=float)
+        n_chunks = -(-n // CHUNK)
+        n_pad = n_chunks * CHUNK
+        Lp, Pt, out = np.empty((n_pad, 2)), np.empty((n_pad, 2, 2)), np.empty((n_pad, 2, 2))
+        L2, A = np.empty((n_pad, 2)), np.zeros(n_pad)
+        A[:n] = 1.0
+        sums = np.empty((n_chunks, 3, 3))
+        z = np.ascontiguousarray(z_plus, float)
+        Pp = np.ascontiguousarray(np.asarray(P_plus, float).T)
+        R = np.ascontiguousarray(self.R_vis.T)
+        n_map = covs.shape[0]
+        # per chunk: the kernels' parameters (arrival_rows from l_before, from the map's
+        # l_hat; scatter_rows), then the address tables of its five calls (a few chunks: lists)
+        par = np.array([[min(CHUNK, n - CHUNK * c), CHUNK, n_map, 0,
+                         min(CHUNK, n - CHUNK * c), CHUNK, n_map, 1,
+                         CHUNK * c, min(CHUNK, n - CHUNK * c), 4] for c in range(n_chunks)],
+                       dtype=np.int64)
+        ad = [x.ctypes.data for x in (rows, l_before, covs, means, Lp, Pt, out, L2, A, sums,
+                                      z, Pp, R, par)]
+        rows_a, lb_a, covs_a, means_a, Lp_a, Pt_a, out_a, L2_a, A_a, sums_a, z_a, Pp_a, R_a, \
+            par_a = ad
+        tables = [[] for _ in range(10)]
+        for c in range(n_chunks):
+            o2, o4, pc = 16 * CHUNK * c, 32 * CHUNK * c, par_a + 88 * c
+            for t, row in zip(tables, (
+                    [rows_a + 8 * CHUNK * c, pc, lb_a + o2, covs_a], [Lp_a + o2, Pt_a + o4],
+                    [z_a, Pp_a, R_a, Lp_a + o2, Pt_a + o4], [out_a + o4],
+                    [rows_a, pc + 64, out_a + o4], [covs_a],
+                    [rows_a + 8 * CHUNK * c, pc + 32, means_a, 0], [L2_a + o2, 0],
+                    [z_a, R_a, L2_a + o2, out_a + o4, A_a + 8 * CHUNK * c],
+                    [sums_a + 72 * c])):
+                t.append(row)
+        kernels = [kn.arrival_rows, self._landmark, kn.scatter_rows]
+        if state:
+            # the state correction reads each chunk's corrected blocks (``out``: symmetric,
+            # so its column-major layout is itself; its padding rows are masked by A = 0)
+            # and l_hat_k of the rows from the map
+            kernels += [kn.arrival_rows, self._state]
+        tables = [np.array(t, dtype=np.int64) for t in tables[:2 * len(kernels)]]
+        parts = [(f, tables[2 * i], tables[2 * i + 1]) for i, f in enumerate(kernels)]
+        if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
+            cuts = [0, n_chunks]
+        else:
+            step = -(-n_chunks // self.workers)
+            cuts = list(range(0, n_chunks, step)) + [n_chunks]
+        self._pool.run_jobs([[(f, np.ascontiguousarray(i[a:b]), np.ascontiguousarray(o[a:b]))
+                              for f, i, o in parts] for a, b in zip(cuts[:-1], cuts[1:])])
+        if not state:
+            return None
+        info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
+        return _sym(np.linalg.inv(_sym(info)))
 
     def predict(self, z_hat, P_zz, W):
         """z^+_k and Pi^+_zz,k from z_hat_{k-1}, Pi_zz,k-1 and the m wheel-speed samples W (m,2)."""
@@ -196,82 +235,4 @@ class ArrivalCost:
         self._chunks(self._state, [np.ascontiguousarray(z_plus, float),
                                    np.ascontiguousarray(self.R_vis.T)], [Lp, Pt, A], [sums])
         info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
-        return _sym(np.linalg.inv(_sym(info)))
-
-
-class Correction:
-    """Steps 2 and 3 of one tick, for the seen landmarks, as compiled jobs over chunks of
-    ``CHUNK`` rows (``ArrivalCost.prepare``): per chunk, the layout of its rows, the
-    landmark corrections and their write-back into the map's Pi_jj (``landmark_shares``);
-    the layout of the solved l_hat_k and the chunk's state-information sum
-    (``state_shares``, after the landmark jobs of the same chunk and after the tick's
-    landmark solve); then Pi_zz,k from the sums in chunk order (``covariance``), whichever
-    thread ran which chunk."""
-
-    def __init__(self, ac: ArrivalCost, z_plus, P_plus, rows, l_before, means, covs):
-        kn = ac._kernels
-        n = rows.shape[0]
-        self.n_chunks = n_chunks = -(-n // CHUNK)
-        n_pad = n_chunks * CHUNK
-        Lp, Pt, out = np.empty((n_pad, 2)), np.empty((n_pad, 2, 2)), np.empty((n_pad, 2, 2))
-        L2, A = np.empty((n_pad, 2)), np.zeros(n_pad)
-        A[:n] = 1.0
-        self._sums = sums = np.empty((n_chunks, 3, 3))
-        self._P_plus = P_plus
-        z = np.ascontiguousarray(z_plus, float)
-        Pp = np.ascontiguousarray(np.asarray(P_plus, float).T)
-        R = np.ascontiguousarray(ac.R_vis.T)
-        n_map = covs.shape[0]
-        # per chunk: the kernels' parameters (arrival_rows from l_before, from the map's
-        # l_hat; scatter_rows), then the address tables of its five calls (a few chunks: lists)
-        par = np.array([[min(CHUNK, n - CHUNK * c), CHUNK, n_map, 0,
-                         min(CHUNK, n - CHUNK * c), CHUNK, n_map, 1,
-                         CHUNK * c, min(CHUNK, n - CHUNK * c), 4] for c in range(n_chunks)],
-                       dtype=np.int64)
-        self._keep = keep = (rows, l_before, covs, means, Lp, Pt, out, L2, A, sums, z, Pp, R,
-                             par)
-        rows_a, lb_a, covs_a, means_a, Lp_a, Pt_a, out_a, L2_a, A_a, sums_a, z_a, Pp_a, R_a, \
-            par_a = (x.ctypes.data for x in keep)
-        tables = [[] for _ in range(10)]
-        for c in range(n_chunks):
-            o2, o4, pc = 16 * CHUNK * c, 32 * CHUNK * c, par_a + 88 * c
-            for t, row in zip(tables, (
-                    [rows_a + 8 * CHUNK * c, pc, lb_a + o2, covs_a], [Lp_a + o2, Pt_a + o4],
-                    [z_a, Pp_a, R_a, Lp_a + o2, Pt_a + o4], [out_a + o4],
-                    [rows_a, pc + 64, out_a + o4], [covs_a],
-                    # the state correction reads each chunk's corrected blocks (``out``:
-                    # symmetric, so its column-major layout is itself; its padding rows are
-                    # masked by A = 0) and l_hat_k of the rows from the map
-                    [rows_a + 8 * CHUNK * c, pc + 32, means_a, 0], [L2_a + o2, 0],
-                    [z_a, R_a, L2_a + o2, out_a + o4, A_a + 8 * CHUNK * c],
-                    [sums_a + 72 * c])):
-                t.append(row)
-        t = [np.array(x, dtype=np.int64) for x in tables]
-        self._landmark = [(kn.arrival_rows, t[0], t[1]), (ac._landmark, t[2], t[3]),
-                          (kn.scatter_rows, t[4], t[5])]
-        self._state = [(kn.arrival_rows, t[6], t[7]), (ac._state, t[8], t[9])]
-
-    def _split(self, parts, n_shares: int) -> list:
-        """n_shares job lists: contiguous runs of chunks, the last shares first (they are the
-        lighter ones of the stages these ride along; empty lists where there are fewer chunks)."""
-        out = [[] for _ in range(n_shares)]
-        step = -(-self.n_chunks // n_shares)
-        for i, a in enumerate(range(0, self.n_chunks, step)):
-            b = min(a + step, self.n_chunks)
-            out[n_shares - 1 - i] = [(f, np.ascontiguousarray(ins[a:b]),
-                                      np.ascontiguousarray(outs[a:b])) for f, ins, outs in parts]
-        return out
-
-    def landmark_shares(self, n_shares: int) -> list:
-        """The landmark corrections (and Pi_jj's write-back) as n_shares job lists."""
-        return self._split(self._landmark, n_shares)
-
-    def state_shares(self, n_shares: int) -> list:
-        """The state-information sums as n_shares job lists (run them after the landmark
-        jobs and after the tick's landmark solve)."""
-        return self._split(self._state, n_shares)
-
-    def covariance(self) -> np.ndarray:
-        """Pi_zz,k, once the state jobs have run."""
-        info = np.linalg.inv(self._P_plus) + self._sums.sum(axis=0).T  # column-major blocks
         return _sym(np.linalg.inv(_sym(info)))

@@ -204,16 +204,13 @@ class LandmarkStage:
         """Whether :meth:`solve_rows` can run (compiled chunks and ``layout_kernels``)."""
         return self._kernels is not None
 
-    def solve_rows(self, rows, means, sources, Z, Rinv, layout_only: bool = False,
-                   extra=None):
+    def solve_rows(self, rows, means, sources, Z, Rinv, layout_only: bool = False):
         """(P_k,l,j) of the landmarks at map rows ``rows`` (L,), each share laid out and
         written back into ``means`` (the map's l_hat, updated in place) by its own thread in
         C (``core.layout_kernels``): the same inputs and results as :meth:`solve`, bit for
         bit. ``sources``: the int64 / double arrays the layout reads (``LandmarkSources``);
         Z: (3, w) window states, w <= the solver's window. ``layout_only``: lay out, do not
-        solve, and return :meth:`laid_out`'s arrays (for tests). ``extra(n)``: n job lists
-        that share i runs after its own (independent work riding along, e.g. the arrival
-        cost's landmark corrections)."""
+        solve, and return :meth:`laid_out`'s arrays (for tests)."""
         L = rows.shape[0]
         if L == 0:
             return
@@ -247,8 +244,6 @@ class LandmarkStage:
         if not (means.flags.c_contiguous and means.dtype == np.float64
                 and means.shape[1:] == (2,)):
             raise ValueError("means must be a C-contiguous (n, 2) float array")
-        if extra is not None:
-            shares = [own + more for own, more in zip(shares, extra(len(shares)))]
         self._pool.run_jobs(shares)
         if layout_only:
             return groups, P0, PM, PI, YY, AA

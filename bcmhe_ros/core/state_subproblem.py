@@ -141,13 +141,11 @@ class StateStage:
             self._inertial_H[W] = H
         return H
 
-    def solve(self, Z0, z_prior, P_prior, U, frames, means=None, extra=None):
+    def solve(self, Z0, z_prior, P_prior, U, frames, means=None):
         """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll
         (n,2,2)); P_ll is read only with ``bearing_weight='landmark_inflated'`` (else None).
         With ``means`` (the map's l_hat, (n_map, 2)) each frame's Lm is instead the map rows
         of its landmarks, gathered straight into the chunks' layout (one copy, not two).
-        ``extra(n)``: n job lists that share i runs after its own in the first iteration
-        (independent compiled work riding along: the arrival cost's state correction).
 
         Returns zeta* as (W, 3) and the cost at the last linearisation point.
         """
@@ -202,12 +200,6 @@ class StateStage:
         if in_c and plan:
             layout, _alive = self._layout_jobs(shares, plan, first, frames, means, Lb, Yb, Ab)
             first_jobs = [lay + run for lay, run in zip(layout, jobs)]
-        if extra is not None:
-            if first_jobs is None or not self.iterations:   # nothing to ride along: alone
-                self._pool.run_jobs(extra(1))
-            else:
-                first_jobs = [own + more for own, more in zip(first_jobs,
-                                                              extra(len(first_jobs)))]
         cost = np.nan
         for it in range(self.iterations):
             Zc[:] = Z
@@ -242,11 +234,6 @@ class StateStage:
             cuts.append(next((i for i, c in enumerate(plan) if c[1] >= target), n))
         cuts.append(n)
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-
-    @property
-    def lays_out_in_c(self) -> bool:
-        """Whether a solve with map rows (``means``) and constant weights lays out in C."""
-        return self._kernels is not None and self.bearing_weight != "landmark_inflated"
 
     def _layout_jobs(self, shares, plan, first, frames, means, Lb, Yb, Ab):
         """Per share, one ``layout_kernels.state_rows`` job over its chunks: l_hat of each

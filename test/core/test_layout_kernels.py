@@ -28,7 +28,7 @@ def test_c_layout_equals_the_numpy_layout_on_every_tick(monkeypatch, workers):
     checked, differ = [], []
     solve = algorithm.Algorithm1._solve_landmarks
 
-    def compare(self, frame, past, Z, problem=None, extra=None):
+    def compare(self, frame, past, Z, problem=None):
         stage = self.landmark_stage
         assert stage.lays_out_in_c
         numpy_layout = stage.laid_out(self.map.means[frame.rows],
@@ -48,7 +48,7 @@ def test_c_layout_equals_the_numpy_layout_on_every_tick(monkeypatch, workers):
                 differ.append((self.k + 1, name))
         old = self.map.born[frame.rows] <= past[0].k if past else np.zeros(0, bool)
         checked.append((frame.rows.size, int(old.sum())))
-        return solve(self, frame, past, Z, problem, extra)
+        return solve(self, frame, past, Z, problem)
 
     monkeypatch.setattr(algorithm.Algorithm1, "_solve_landmarks", compare)
     cfg, ticks = benchmark.dense_ticks(300, 2.0)
@@ -148,33 +148,3 @@ def test_arrival_correct_rows_equals_the_numpy_corrections(n, workers):
     with pytest.raises(RuntimeError, match="code 2"):
         ac.correct_rows(z, P_plus, bad, l_before, means, covs.copy())
     ac.close()
-
-
-@pytest.mark.parametrize("workers", [1, 2, 3])
-def test_the_arrival_cost_riding_along_the_subproblems_changes_no_bit(monkeypatch, workers):
-    """Algorithm 1 runs the arrival cost's corrections inside the landmark and state stages'
-    parallel regions (``Algorithm1._riding_correction``): a dense run gives the same poses,
-    covariances and map as with the corrections in their own stage after the solves."""
-    cfg, ticks = benchmark.dense_ticks(300, 2.0)
-    settings = settings_for_scenario(cfg, "paper", workers=workers, max_frame_points=10 ** 6,
-                                     horizon=10)
-    rode = []
-    riding = algorithm.Algorithm1._riding_correction
-
-    def spy(self, *args):
-        corr = riding(self, *args)
-        rode.append(corr is not None)
-        return corr
-
-    def run():
-        return [(e.pose, e.pose_covariance, np.asarray(e.map.means), np.asarray(e.map.covariances))
-                for _, e in feed_ticks(ticks, settings)]
-
-    monkeypatch.setattr(algorithm.Algorithm1, "_riding_correction", spy)
-    together = run()
-    assert sum(rode) == len(ticks) - 10 and len(rode) == len(ticks) - 1   # k >= N: all
-    monkeypatch.setattr(algorithm.Algorithm1, "_riding_correction", lambda self, *a: None)
-    apart = run()
-    assert len(together) == len(apart) == len(ticks)
-    for a, b in zip(together, apart):
-        assert all(np.array_equal(x, y) for x, y in zip(a, b))
