@@ -225,7 +225,9 @@ class LandmarkMap:
         """Rows len(self) .. for ``new_ids``, first seen at tick k (the index has them)."""
         i, m = self._n, new_ids.size
         if i + m > self._ids.shape[0]:
-            cap = max(16, 2 * self._ids.shape[0], i + m)
+            cap = max(16, self._ids.shape[0])
+            while cap < i + m:                     # doubling: amortised O(1) per row
+                cap *= 2
 
             def grow(a):
                 out = np.zeros((cap,) + a.shape[1:], dtype=a.dtype)
