@@ -297,9 +297,9 @@ class AnchoredMhe:
                                for t, r in enumerate(win) if t >= first] or [np.zeros(0, int)])
         obs_rows = np.concatenate([r.rows for r in win[first:]] or [np.zeros(0, np.int64)])
         obs_Y = np.concatenate([r.Y for r in win[first:]] or [np.zeros((0, 2))])
-        rows = np.unique(obs_rows)
+        rows = self.map.union([r.rows for r in win[first:]])    # = np.unique(obs_rows)
         L = rows.size
-        col = np.searchsorted(rows, obs_rows)
+        col = self.map.places(rows, obs_rows)                   # = np.searchsorted
         Yw, Aw = np.zeros((L, w, 2)), np.zeros((L, w))
         Yw[col, t_of], Aw[col, t_of] = obs_Y, 1.0
         # priors: anchor slot a, l0, G, C, z_a; loadings B on the common factor f

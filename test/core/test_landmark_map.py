@@ -111,6 +111,20 @@ def test_union_is_the_sorted_distinct_rows_and_leaves_its_scratch_clean():
     np.testing.assert_array_equal(m.union([np.array([2999, 3, 2999])]), [3, 2999])
 
 
+def test_places_is_searchsorted_into_the_union_and_checks_membership():
+    rng = np.random.default_rng(6)
+    m = LandmarkMap()
+    m.admit(np.arange(800), k=0)
+    for _ in range(20):
+        parts = [rng.integers(0, 800, rng.integers(1, 300)) for _ in range(rng.integers(1, 22))]
+        rows, query = m.union(parts), np.concatenate(parts)
+        np.testing.assert_array_equal(m.places(rows, query), np.searchsorted(rows, query))
+        assert np.all(m._stamp == -1)
+    with pytest.raises(ValueError, match="not among"):
+        m.places(np.array([1, 5]), np.array([5, 2]))
+    assert np.all(m._stamp == -1) and m.places(np.array([3]), np.zeros(0)).size == 0
+
+
 @pytest.mark.parametrize("profile_name", ["anchored", "paper", "batch"])
 def test_every_estimate_hands_out_the_map_as_it_was_at_its_tick(profile_name):
     """Over a run of each method the published map equals the engine's live map after every
