@@ -98,31 +98,25 @@ def test_gather_reads_any_rows_of_the_chunks_as_the_whole_map_does():
         snap.gather(np.array([n]))
 
 
-def test_union_is_the_sorted_distinct_rows_and_leaves_its_scratch_clean():
+def test_union_and_places_are_np_unique_and_searchsorted_and_leave_the_scratch_clean():
+    """union: the sorted distinct rows of its parts; places: each row's position among them
+    (the default's window problem uses both instead of np.unique / np.searchsorted)."""
     rng = np.random.default_rng(4)
     m = LandmarkMap()
     m.admit(np.arange(500), k=0)
     for _ in range(20):
-        parts = [rng.integers(0, 500, rng.integers(0, 200)) for _ in range(rng.integers(1, 12))]
-        np.testing.assert_array_equal(m.union(parts), np.unique(np.concatenate(parts)))
-        assert np.all(m._stamp == -1)
-    assert m.union([]).size == 0 and m.union([np.zeros(0, np.int64)]).size == 0
-    m.admit(np.arange(500, 3000), k=1)               # the scratch grows with the map
-    np.testing.assert_array_equal(m.union([np.array([2999, 3, 2999])]), [3, 2999])
-
-
-def test_places_is_searchsorted_into_the_union_and_checks_membership():
-    rng = np.random.default_rng(6)
-    m = LandmarkMap()
-    m.admit(np.arange(800), k=0)
-    for _ in range(20):
-        parts = [rng.integers(0, 800, rng.integers(1, 300)) for _ in range(rng.integers(1, 22))]
+        parts = [rng.integers(0, 500, rng.integers(0, 300)) for _ in range(rng.integers(1, 22))]
         rows, query = m.union(parts), np.concatenate(parts)
+        np.testing.assert_array_equal(rows, np.unique(query))
         np.testing.assert_array_equal(m.places(rows, query), np.searchsorted(rows, query))
         assert np.all(m._stamp == -1)
+    assert m.union([]).size == 0 and m.union([np.zeros(0, np.int64)]).size == 0
     with pytest.raises(ValueError, match="not among"):
         m.places(np.array([1, 5]), np.array([5, 2]))
     assert np.all(m._stamp == -1) and m.places(np.array([3]), np.zeros(0)).size == 0
+    m.admit(np.arange(500, 3000), k=1)               # the scratch grows with the map
+    np.testing.assert_array_equal(m.union([np.array([2999, 3, 2999])]), [3, 2999])
+    np.testing.assert_array_equal(m.places([3, 2999], [2999, 3, 2999]), [1, 0, 1])
 
 
 @pytest.mark.parametrize("profile_name", ["anchored", "paper", "batch"])
