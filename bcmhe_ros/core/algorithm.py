@@ -33,9 +33,9 @@ from .batched import inv2_lu
 from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
-from .measurements import checked_frame
 from .landmark_subproblem import LandmarkStage
 from .layout_kernels import LandmarkSources
+from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .state_subproblem import StateStage
