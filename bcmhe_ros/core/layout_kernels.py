@@ -70,8 +70,9 @@ enum { FIRST, COUNT, PADDED, WINDOW, N_FRAMES, USE_START, START_K, N_MAP, N_SNAP
         bearings addresses.
    res: 0 p0 (padded x 2), 1 prior mean, 2 prior information (column-major 2x2 blocks),
         3 Y (padded x W x 2), 4 A (padded x W).
-   Returns 0; 2 a singular prior covariance; 3 a landmark older than the window start beyond
-   the snapshot; 4 + f a row of window frame f outside the map. */
+   Returns 0; 1 a seen row outside the map; 2 a singular prior covariance; 3 a landmark older
+   than the window start beyond the snapshot; 4 + f a row of window frame f outside the map
+   (nothing is read out of bounds; the share's later jobs, its write-back, do not run). */
 int bcmhe_landmark_inputs(const double **arg, double **res, void *iw, double *w, int mem) {
     const int64_t *rows = (const int64_t *) arg[0], *par = (const int64_t *) arg[1];
     const double *l_hat = arg[2], *init_m = arg[3], *init_P = arg[4];
@@ -94,6 +95,8 @@ int bcmhe_landmark_inputs(const double **arg, double **res, void *iw, double *w,
             continue;
         }
         int64_t r = rows[first + i];
+        if (r < 0 || r >= n_map)
+            return 1;
         p0[2 * i] = l_hat[2 * r];
         p0[2 * i + 1] = l_hat[2 * r + 1];
         const double *m = init_m + 2 * r, *P = init_P + 4 * r;

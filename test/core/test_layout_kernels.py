@@ -100,11 +100,16 @@ def test_bad_rows_and_singular_priors_stop_with_an_error():
     Y = np.tile([1.0, 0.0], (rows.size, 1))
     outside = rows.copy()
     outside[150] = len(lmap) + 7                     # a window frame's row beyond the map
-    with pytest.raises(RuntimeError, match="code 5"):
+    with pytest.raises(RuntimeError, match=r"code 5\)"):
         stage.solve_rows(rows, lmap.means, _sources(lmap, rows, [(rows, Y), (outside, Y)]),
                          np.zeros((3, 2)), np.eye(2))
+    seen = rows.copy()
+    seen[190] = -4                                   # a seen row outside the map
+    with pytest.raises(RuntimeError, match=r"code 1\)"):
+        stage.solve_rows(seen, lmap.means, _sources(lmap, rows, [(rows, Y)]),
+                         np.zeros((3, 1)), np.eye(2))
     lmap.initial_covariances[170] = 0.0              # singular: no prior information
-    with pytest.raises(RuntimeError, match="code 2"):
+    with pytest.raises(RuntimeError, match=r"code 2\)"):
         stage.solve_rows(rows, lmap.means, _sources(lmap, rows, [(rows, Y)]),
                          np.zeros((3, 1)), np.eye(2))
     with pytest.raises(ValueError, match="differ in number"):
@@ -145,6 +150,6 @@ def test_arrival_correct_rows_equals_the_numpy_corrections(n, workers):
         assert (np.array_equal(got_P, ref_P) if state else got_P is None)
     bad = rows.copy()
     bad[-1] = n_map + 3
-    with pytest.raises(RuntimeError, match="code 2"):
+    with pytest.raises(RuntimeError, match=r"code 2\)"):
         ac.correct_rows(z, P_plus, bad, l_before, means, covs.copy())
     ac.close()
