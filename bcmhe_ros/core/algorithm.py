@@ -34,7 +34,7 @@ from .estimate import TickEstimate
 from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
 from .landmark_map import LandmarkMap
 from .landmark_subproblem import LandmarkStage
-from .layout_kernels import LandmarkSources
+from .layout_kernels import LandmarkSources, frame_row
 from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
@@ -51,6 +51,7 @@ class _Frame:
     bearings: np.ndarray   # (M, 2)
     rows: np.ndarray       # (M,) rows in the LandmarkMap
     new: list              # positions (in ids) of the landmarks first seen now
+    row: Optional[np.ndarray] = None   # its frame-table row for the C layouts (or None)
 
 
 class Algorithm1:
@@ -146,10 +147,15 @@ class Algorithm1:
         self._ranges = ranges_by_id(ids, ranges)
         timing = {}
         frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
+        # Pi_k's corrections read only l_hat_k and the landmarks' Pi_jj, not the state
+        # subproblem: laid out now, some of their chunks run on a pool thread while the
+        # last state subproblem does its serial steps (StateStage.solve's ``alongside``)
+        corrections = self._arrival_corrections(frame, z_plus, P_plus, l_before)
         timing["bookkeeping"] = time.perf_counter() - t0
-        z_hat = self._block_coordinate_sweeps(k, frame, z_plus, u, timing)
+        z_hat = self._block_coordinate_sweeps(k, frame, z_plus, u, timing, corrections)
         t3 = time.perf_counter()
-        P_zz = self._update_arrival_cost(frame, z_plus, P_plus, l_before)
+        P_zz = self._update_arrival_cost(frame, z_plus, P_plus, l_before,
+                                         corrections=corrections)
         timing["arrival_cost"] = time.perf_counter() - t3
         return self._push_window(k, int(stamp_ns), frame, z_hat, P_zz, u, timing, t0)
 
@@ -184,12 +190,19 @@ class Algorithm1:
         if new:
             lm, Pm = initialise_landmarks(s, z_plus, Y[new], ranges_of(self._ranges, ids[new]))
             self.map.initialise(rows[new], lm, Pm)
-        return _Frame(ids, Y, rows, new), self.map.means[rows].copy()
+        frame = _Frame(ids, Y, rows, new)
+        if self.landmark_stage.lays_out_in_c or self.state_stage.lays_out_in_c:
+            frame.rows = rows = np.ascontiguousarray(rows, dtype=np.int64)
+            frame.bearings = np.ascontiguousarray(Y, dtype=float)
+            frame.row = frame_row(frame.rows, frame.bearings)
+        return frame, self.map.means[rows].copy()
 
-    def _block_coordinate_sweeps(self, k, frame, z_plus, u, timing) -> np.ndarray:
+    def _block_coordinate_sweeps(self, k, frame, z_plus, u, timing,
+                                 corrections=None) -> np.ndarray:
         """(P_k,l,j) for the landmarks seen at k, then (P_k,z) at l_hat_k (moving phase only),
         ``bcd_sweeps`` times; the paper does one sweep, more re-solve both blocks, the
-        landmarks at the new window zeta*. Returns z_hat_k."""
+        landmarks at the new window zeta*. The last sweep's (P_k,z) may run chunks of the
+        arrival cost's ``corrections`` alongside (then l_hat_k is final). Returns z_hat_k."""
         s = self.settings
         past = self.window.last(s.horizon)          # ticks k-N .. k-1 (fewer while k < N)
         Z = np.vstack([self._window_state(r) for r in past] + [z_plus])
@@ -199,7 +212,7 @@ class Algorithm1:
         moving = k >= s.horizon
         z_hat = z_plus
         timing["landmarks"] = timing["state"] = 0.0
-        for _ in range(s.bcd_sweeps):
+        for sweep in range(s.bcd_sweeps):
             t1 = time.perf_counter()
             if frame.rows.size:
                 self._solve_landmarks(frame, past, Z, problem)
@@ -207,7 +220,9 @@ class Algorithm1:
             timing["landmarks"] += t2 - t1
             if not moving:
                 break
-            Z = self._solve_states(k, frame, past, Z, u)
+            last = sweep == s.bcd_sweeps - 1
+            Z = self._solve_states(k, frame, past, Z, u,
+                                   corrections.pending if last and corrections else None)
             z_hat = Z[-1]
             timing["state"] += time.perf_counter() - t2
         return z_hat
@@ -219,7 +234,8 @@ class Algorithm1:
             where = self._seen_places(rows)
             try:
                 frames = [(r.seen, r.bearings) for r in past] + [(rows, frame.bearings)]
-                sources = LandmarkSources(self.map, past[0] if past else None, where, frames)
+                sources = LandmarkSources(self.map, past[0] if past else None, where, frames,
+                                          self._frame_table(past, frame))
                 self.landmark_stage.solve_rows(rows, self.map.means, sources, Z.T, self._Rinv)
             finally:
                 where[rows] = -1                     # back to all -1 for the next tick
@@ -231,24 +247,47 @@ class Algorithm1:
                                                       Z.T, Yw, Aw, self._Rinv)
         self.map.touch(frame.rows)
 
-    def _solve_states(self, k, frame, past, Z, u) -> np.ndarray:
-        """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z."""
+    def _solve_states(self, k, frame, past, Z, u, alongside=None) -> np.ndarray:
+        """zeta*_{k-N..k} of (P_k,z) at l_hat_k, warm-started at Z (``alongside``: shares of
+        jobs it may run meanwhile, taken off the list; StateStage.solve)."""
         start = past[0]
         U = np.vstack([r.u_in for r in past[1:]] + [u])
         frames = [self._state_frame(r.seen, r.bearings, k) for r in past] + \
             [self._state_frame(frame.rows, frame.bearings, k)]
-        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames, self.map.means)
+        # the frames are the records' own when no bearing is gated out: their table is kept
+        table = None if self.settings.state_landmark_min_age else self._frame_table(past, frame)
+        Z, _ = self.state_stage.solve(Z, start.z_hat, start.P_zz, U, frames, self.map.means,
+                                      table, alongside)
         if self.settings.window_states == "smoothed":
             self._smoothed = {start.k + i: Z[i] for i in range(Z.shape[0])}
         return Z
 
-    def _update_arrival_cost(self, frame, z_plus, P_plus, l_before, fixed_pose_covariance=None):
+    def _arrival_corrections(self, frame, z_plus, P_plus, l_before):
+        """Pi_k's corrections of tick k >= 1 laid out in C (``ArrivalCost.prepare_rows``),
+        with ``pending``, the list of their chunks not run yet; None without the C path."""
+        if not self.arrival.lays_out_in_c:
+            return None
+        corrections = self.arrival.prepare_rows(z_plus, P_plus, frame.rows, l_before,
+                                                self.map.means, self.map.covariances,
+                                                self.settings.arrival_state_correction)
+        corrections.pending = list(corrections.chunks)
+        return corrections
+
+    def _update_arrival_cost(self, frame, z_plus, P_plus, l_before, fixed_pose_covariance=None,
+                             corrections=None):
         """Pi_k: block-diagonal EKF correction at y_k of the seen landmark blocks, then of the
-        state block (unless the pose is known, tick 0). Returns Pi_zz,k."""
+        state block (unless the pose is known, tick 0). Returns Pi_zz,k. ``corrections``:
+        ``_arrival_corrections``' (their pending chunks run here)."""
         s = self.settings
         covs = self.map.covariances
         rows = frame.rows
         state = fixed_pose_covariance is None and s.arrival_state_correction
+        if corrections is not None:                # laid out, some chunks run already
+            corrections.run(len(corrections.chunks) - len(corrections.pending))
+            corrections.pending = []
+            self.map.touch(rows)
+            P_zz = corrections.result()
+            return P_zz if state else P_plus
         if self.arrival.lays_out_in_c:             # the same, laid out by the shares in C
             P_zz = self.arrival.correct_rows(z_plus, P_plus, rows, l_before, self.map.means,
                                              covs, state)
@@ -269,7 +308,8 @@ class Algorithm1:
         """Record tick k in the window and hand out its estimate."""
         published = self.map.published()      # l_hat_k, Pi_jj,k: O(changed rows), shared
         self.window.push(TickRecord(k=k, stamp_ns=stamp_ns, z_hat=z_hat, P_zz=P_zz, u_in=u,
-                                    seen=frame.rows, bearings=frame.bearings, landmarks=published))
+                                    seen=frame.rows, bearings=frame.bearings, landmarks=published,
+                                    frame_row=frame.row))
         self.k = k
         ids = frame.ids
         self._last = TickEstimate(
@@ -309,6 +349,15 @@ class Algorithm1:
         covs = self.map.covariances[rows] if s.state_bearing_weight == "landmark_inflated" \
             else None
         return rows, bearings, covs
+
+    @staticmethod
+    def _frame_table(past, frame) -> np.ndarray:
+        """The window's frame table (``layout_kernels.frame_row`` of ticks k-N .. k): the
+        rows were made when each tick's frame was, so this is one stack per tick."""
+        rows = [r.frame_row for r in past] + [frame.row]
+        if any(r is None for r in rows):            # records made without the C layouts
+            return None
+        return np.stack(rows)
 
     def _window_state(self, record: TickRecord) -> np.ndarray:
         if self.settings.window_states == "smoothed":

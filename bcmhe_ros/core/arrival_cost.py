@@ -28,7 +28,7 @@ import numpy as np
 from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import Models, bearing
-from .worker_pool import WorkerPool
+from .worker_pool import JobList, WorkerPool, kept_too_large
 
 CHUNK = 512
 """Landmarks per compiled call (fixed: the reduction order must not depend on the workers)."""
@@ -91,6 +91,12 @@ class ArrivalCost:
         self.workers = int(workers)
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_arrival") if pool is None else pool
+        # correct_rows: chunk arrays, z^+, Pi^+ (column-major), R (column-major) kept between
+        # ticks, and its job tables per number of rows (``_tables_for``)
+        self._buffers = None
+        self._z, self._Pp = np.empty(3), np.empty((3, 3))
+        self._R = np.ascontiguousarray(self.R_vis.T)
+        self._cache: dict = {}
 
     def close(self):
         if self._own_pool:
@@ -146,29 +152,76 @@ class ArrivalCost:
         ``means[rows]``) give them, bit for bit; each share of chunks lays out its rows,
         corrects them and writes its Pi_jj,k into ``covs`` (the map's, updated in place) in C
         (``core.layout_kernels``). Returns Pi_zz,k, or None without ``state``."""
+        corrections = self.prepare_rows(z_plus, P_plus, rows, l_before, means, covs, state)
+        corrections.run()
+        return corrections.result()
+
+    def prepare_rows(self, z_plus, P_plus, rows, l_before, means, covs,
+                     state: bool = True) -> "Corrections":
+        """:meth:`correct_rows` laid out, not run: its chunks' jobs, to run now or some of
+        them earlier, alongside other work (``Corrections``). Reads z_plus, P_plus, rows and
+        l_before now; means and covs when the jobs run."""
         n = rows.shape[0]
         if n == 0:
-            return P_plus.copy() if state else None
+            return Corrections(self, None, P_plus, state)
         for a, shape in ((means, (2,)), (covs, (2, 2))):
             if not (a.dtype == np.float64 and a.flags.c_contiguous and a.shape[1:] == shape):
                 raise ValueError("means and covs must be the map's C-contiguous float arrays")
-        kn = self._kernels
-        rows = np.ascontiguousarray(rows, dtype=np.int64)
-        l_before = np.ascontiguousarray(l_before, dtype=float)
+        entry = self._tables_for(n, means, covs, state)
+        par, rows_b, lb_b, A, z, Pp = entry["keep"][:6]
+        par[:, 2] = par[:, 6] = covs.shape[0]         # n_map, for the kernels' row checks
+        rows_b[:n] = rows
+        lb_b[:n] = l_before
+        A[:n], A[n:] = 1.0, 0.0
+        z[:] = z_plus
+        Pp[:] = np.asarray(P_plus, float).T
+        return Corrections(self, entry, P_plus, state)
+
+    def _rest(self, entry, first: int) -> list:
+        """The shares of chunks first .. over the workers (cached in the entry)."""
+        got = entry["rest"].get(first)
+        if got is None:
+            n_chunks = len(entry["chunks"])
+            left = n_chunks - first
+            if not self._pool.parallel or left < PARALLEL_MIN_CHUNKS:
+                cuts = [first, n_chunks]
+            else:
+                step = -(-left // self.workers)
+                cuts = list(range(first, n_chunks, step)) + [n_chunks]
+            got = entry["rest"][first] = [
+                JobList([job for c in range(a, b) for job in entry["chunks"][c]])
+                for a, b in zip(cuts[:-1], cuts[1:])]
+        return got
+
+    def _tables_for(self, n: int, means, covs, state: bool) -> tuple:
+        """{chunks: per chunk its jobs, rest: shares of the chunks from a first one, sums: the
+        chunks' state sums, keep: what the jobs read} of :meth:`correct_rows` for n rows:
+        cached per (n, the map arrays' addresses, state), with the chunk arrays kept (grown
+        by doubling, which drops the cache)."""
+        key = (n, means.ctypes.data, covs.ctypes.data, state)
+        got = self._cache.get(key)
+        if got is not None:
+            return got
         n_chunks = -(-n // CHUNK)
         n_pad = n_chunks * CHUNK
-        Lp, Pt, out = np.empty((n_pad, 2)), np.empty((n_pad, 2, 2)), np.empty((n_pad, 2, 2))
-        L2, A = np.empty((n_pad, 2)), np.zeros(n_pad)
-        A[:n] = 1.0
-        sums = np.empty((n_chunks, 3, 3))
-        z = np.ascontiguousarray(z_plus, float)
-        Pp = np.ascontiguousarray(np.asarray(P_plus, float).T)
-        R = np.ascontiguousarray(self.R_vis.T)
-        n_map = covs.shape[0]
+        have = 0 if self._buffers is None else self._buffers[0].shape[0]
+        if have < n_pad or kept_too_large(have, n_pad):
+            cap = max(n_pad, min(2 * have, 4 * n_pad))
+            self._buffers = (np.empty((cap, 2)), np.empty((cap, 2, 2)), np.empty((cap, 2, 2)),
+                             np.empty((cap, 2)), np.zeros(cap), np.empty((cap // CHUNK, 3, 3)),
+                             np.zeros(cap, np.int64), np.empty((cap, 2)))
+            self._cache.clear()
+        if len(self._cache) >= 64:
+            self._cache.clear()
+        Lp, Pt, out, L2, A, sums, rows, l_before = self._buffers
+        A, sums = A[:n_pad], sums[:n_chunks]
+        z, Pp, R = self._z, self._Pp, self._R
+        kn = self._kernels
         # per chunk: the kernels' parameters (arrival_rows from l_before, from the map's
-        # l_hat; scatter_rows), then the address tables of its five calls (a few chunks: lists)
-        par = np.array([[min(CHUNK, n - CHUNK * c), CHUNK, n_map, 0,
-                         min(CHUNK, n - CHUNK * c), CHUNK, n_map, 1,
+        # l_hat; scatter_rows; n_map is written per call), then the address tables of its
+        # five calls
+        par = np.array([[min(CHUNK, n - CHUNK * c), CHUNK, 0, 0,
+                         min(CHUNK, n - CHUNK * c), CHUNK, 0, 1,
                          CHUNK * c, min(CHUNK, n - CHUNK * c), 4] for c in range(n_chunks)],
                        dtype=np.int64)
         ad = [x.ctypes.data for x in (rows, l_before, covs, means, Lp, Pt, out, L2, A, sums,
@@ -194,17 +247,12 @@ class ArrivalCost:
             kernels += [kn.arrival_rows, self._state]
         tables = [np.array(t, dtype=np.int64) for t in tables[:2 * len(kernels)]]
         parts = [(f, tables[2 * i], tables[2 * i + 1]) for i, f in enumerate(kernels)]
-        if not self._pool.parallel or n_chunks < PARALLEL_MIN_CHUNKS:
-            cuts = [0, n_chunks]
-        else:
-            step = -(-n_chunks // self.workers)
-            cuts = list(range(0, n_chunks, step)) + [n_chunks]
-        self._pool.run_jobs([[(f, np.ascontiguousarray(i[a:b]), np.ascontiguousarray(o[a:b]))
-                              for f, i, o in parts] for a, b in zip(cuts[:-1], cuts[1:])])
-        if not state:
-            return None
-        info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
-        return _sym(np.linalg.inv(_sym(info)))
+        # per chunk its five calls, in order (a chunk's calls read what the ones before wrote)
+        chunks = [JobList([(f, i[c:c + 1], o[c:c + 1]) for f, i, o in parts])
+                  for c in range(n_chunks)]
+        got = self._cache[key] = {"chunks": chunks, "rest": {}, "sums": sums,
+                                  "keep": (par, rows, l_before, A, z, Pp, tables)}
+        return got
 
     def predict(self, z_hat, P_zz, W):
         """z^+_k and Pi^+_zz,k from z_hat_{k-1}, Pi_zz,k-1 and the m wheel-speed samples W (m,2)."""
@@ -235,4 +283,31 @@ class ArrivalCost:
         self._chunks(self._state, [np.ascontiguousarray(z_plus, float),
                                    np.ascontiguousarray(self.R_vis.T)], [Lp, Pt, A], [sums])
         info = np.linalg.inv(P_plus) + sums.sum(axis=0).T     # column-major blocks
+        return _sym(np.linalg.inv(_sym(info)))
+
+
+class Corrections:
+    """One tick's arrival-cost corrections laid out by :meth:`ArrivalCost.prepare_rows`:
+    ``chunks`` (a share of jobs per chunk of ``CHUNK`` rows, to run in order within a chunk,
+    any chunk on any thread), ``run(first)`` runs chunks first .. over the workers, and
+    ``result()`` after every chunk has run is Pi_zz,k (None without the state correction).
+    Which thread ran a chunk changes nothing: each writes only its own rows and sums."""
+
+    def __init__(self, cost: ArrivalCost, entry, P_plus, state: bool):
+        self._cost, self._entry, self._P_plus, self._state = cost, entry, P_plus, state
+
+    @property
+    def chunks(self) -> list:
+        return [] if self._entry is None else self._entry["chunks"]
+
+    def run(self, first: int = 0):
+        if self._entry is not None and first < len(self._entry["chunks"]):
+            self._cost._pool.run_jobs(self._cost._rest(self._entry, first))
+
+    def result(self):
+        if not self._state:
+            return None
+        if self._entry is None:
+            return self._P_plus.copy()
+        info = np.linalg.inv(self._P_plus) + self._entry["sums"].sum(axis=0).T   # column-major
         return _sym(np.linalg.inv(_sym(info)))

@@ -10,6 +10,7 @@ waited for the GIL the pool thread held, took 311-488 us against 320 us alone. S
 - ``call_many`` evaluates a compiled function on a table of input/output addresses, one row
   per chunk, in one ctypes call (the GIL is released for the whole share, not taken back
   between chunks);
+- ``run_jobs`` runs a list of such jobs (a share) in one call: the caller's share;
 - ``worker`` is a pool thread's loop: it spins on its control block's ``posted`` counter and
   runs the posted jobs (``call_many`` calls) itself, so its share never needs the GIL; it
   returns to Python only to run a Python task, to stop, or after ``spin`` seconds without
@@ -123,6 +124,21 @@ int64_t bcmhe_window_bearings(const int64_t *where, int64_t n_where, int64_t W,
     return 0;
 }
 
+/* Run n_jobs jobs (rows of JOB_WORDS) in order; stop at the first non-zero code, returned. */
+int64_t bcmhe_run_jobs(const int64_t *jobs, int64_t n_jobs) {
+    int64_t code = 0;
+    for (int64_t j = 0; j < n_jobs && code == 0; j++) {
+        const int64_t *b = jobs + JOB_WORDS * j;
+        code = bcmhe_call_many((void *) (intptr_t) b[0], b[1], b[2], b[3],
+                               (const int64_t *) (intptr_t) b[4],
+                               (const int64_t *) (intptr_t) b[5],
+                               (const double **) (intptr_t) b[6],
+                               (double **) (intptr_t) b[7],
+                               (void *) (intptr_t) b[8], (double *) (intptr_t) b[9]);
+    }
+    return code;
+}
+
 /* A pool thread: run the job tasks posted to ctl, starting after task `seen`. Returns the
    count of the first task that is not jobs (Python, stop: >= 1), or -1 - the count of the
    last task run after spin_ns without a new one. */
@@ -133,17 +149,7 @@ int64_t bcmhe_worker(int64_t *ctl, int64_t seen, int64_t spin_ns) {
             return -1 - seen;
         if (ctl[KIND] != 0)
             return posted;
-        int64_t code = 0;
-        const int64_t *jobs = (const int64_t *) (intptr_t) ctl[JOBS];
-        for (int64_t j = 0; j < ctl[N_JOBS] && code == 0; j++) {
-            const int64_t *b = jobs + JOB_WORDS * j;
-            code = bcmhe_call_many((void *) (intptr_t) b[0], b[1], b[2], b[3],
-                                   (const int64_t *) (intptr_t) b[4],
-                                   (const int64_t *) (intptr_t) b[5],
-                                   (const double **) (intptr_t) b[6],
-                                   (double **) (intptr_t) b[7],
-                                   (void *) (intptr_t) b[8], (double *) (intptr_t) b[9]);
-        }
+        int64_t code = bcmhe_run_jobs((const int64_t *) (intptr_t) ctl[JOBS], ctl[N_JOBS]);
         ctl[CODE] = code;
         seen = posted;
         bcmhe_store(&ctl[DONE], seen);
@@ -157,6 +163,7 @@ def _bind(c) -> SimpleNamespace:
             "bcmhe_wait_while": (i64, [ptr, i64, i64]),
             "bcmhe_store": (None, [ptr, i64]),
             "bcmhe_worker": (i64, [ptr, i64, i64]),
+            "bcmhe_run_jobs": (i64, [ptr, i64]),
             "bcmhe_window_bearings": (i64, [ptr, i64, i64] + [ptr] * 5)}
     fns = {}
     for name, (restype, argtypes) in spec.items():
@@ -166,7 +173,7 @@ def _bind(c) -> SimpleNamespace:
 
 
 def library() -> Optional[SimpleNamespace]:
-    """The compiled helpers (``call_many``, ``wait_while``, ``store``, ``worker``,
+    """The compiled helpers (``call_many``, ``run_jobs``, ``wait_while``, ``store``, ``worker``,
     ``window_bearings``: ctypes functions taking addresses as ints), or None when no C
     compiler works. Built and loaded once per process."""
     return load_once("bcmhe_gil_free", SOURCE, _bind)

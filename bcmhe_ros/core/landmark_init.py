@@ -20,15 +20,26 @@ def initialise_from_bearings(z, bearings, depth, sigma_along, sigma_across):
     """Landmark means (n,2) and covariances (n,2,2) from pose z (3,) and body bearings (n,2);
     ``depth`` and ``sigma_along`` are scalars or (n,) arrays."""
     b = np.asarray(bearings, float).reshape(-1, 2)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    n = b.shape[0]
+    # elementwise, in the operations (and so the roundings) of the ray / outer-product form:
+    # along = R(theta) b / |b|, across = along rotated by +90 deg,
+    # cov = sigma_along^2 along along^T + sigma_across^2 across across^T
+    norm = np.sqrt(b[:, 0] * b[:, 0] + b[:, 1] * b[:, 1])
+    u0, u1 = b[:, 0] / norm, b[:, 1] / norm
     c, s = np.cos(z[2]), np.sin(z[2])
-    along = np.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1]], axis=1)
-    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
-    depth = np.broadcast_to(np.asarray(depth, float), (b.shape[0],))[:, None]
-    var_along = np.broadcast_to(np.asarray(sigma_along, float) ** 2, (b.shape[0],))
-    means = np.asarray(z[:2], float) + depth * along
-    cov = var_along[:, None, None] * np.einsum("ni,nj->nij", along, along) \
-        + (sigma_across ** 2) * np.einsum("ni,nj->nij", across, across)
+    a0, a1 = c * u0 - s * u1, s * u0 + c * u1
+    depth = np.broadcast_to(np.asarray(depth, float), (n,))
+    var = np.broadcast_to(np.asarray(sigma_along, float) ** 2, (n,))
+    across2 = sigma_across ** 2
+    means = np.empty((n, 2))
+    means[:, 0] = z[0] + depth * a0
+    means[:, 1] = z[1] + depth * a1
+    cov = np.empty((n, 2, 2))
+    cross = var * (a0 * a1) + across2 * -(a1 * a0)
+    cov[:, 0, 0] = var * (a0 * a0) + across2 * (a1 * a1)
+    cov[:, 0, 1] = cross
+    cov[:, 1, 0] = cross
+    cov[:, 1, 1] = var * (a1 * a1) + across2 * (a0 * a0)
     return means, cov
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from .id_index import IdIndex
 
-CHUNK = 64
+CHUNK = 256
 """Rows per chunk of a :class:`MapSnapshot`."""
 
 
@@ -178,27 +178,25 @@ class LandmarkMap:
         """The map as it is now, read-only: the chunks with changed rows are rebuilt, the
         others shared with earlier snapshots."""
         n, n_chunks = self._n, -(-self._n // CHUNK)
-        del self._chunks[n_chunks:]
-        fresh = []
-        self._mark(np.arange(len(self._chunks), n_chunks))   # chunks never published
-        for c in np.flatnonzero(self._dirty[:n_chunks]).tolist():
-            if c >= n_chunks:
-                continue
+        chunks = self._chunks
+        del chunks[n_chunks:]
+        self._mark(np.arange(len(chunks), n_chunks))   # chunks never published
+        chunks.extend([None] * (n_chunks - len(chunks)))
+        if self._addresses.shape[0] < n_chunks:
+            grown = np.zeros((max(n_chunks, 2 * self._addresses.shape[0]), 2), np.int64)
+            grown[:self._addresses.shape[0]] = self._addresses
+            self._addresses = grown
+        dirty = np.flatnonzero(self._dirty[:n_chunks])
+        ids, means, covs, at = self._ids, self._l, self._P, []
+        for c in dirty.tolist():
             a, b = c * CHUNK, min(n, (c + 1) * CHUNK)
-            chunk = _frozen(self._ids[a:b], self._l[a:b], self._P[a:b])
-            if c < len(self._chunks):
-                self._chunks[c] = chunk
-            else:
-                self._chunks.append(chunk)
-            if c >= self._addresses.shape[0]:
-                self._addresses = np.concatenate(
-                    [self._addresses, np.zeros((max(c + 1, 2 * self._addresses.shape[0])
-                                                - self._addresses.shape[0], 2), np.int64)])
-            self._addresses[c] = chunk[1].ctypes.data, chunk[2].ctypes.data
-            fresh.append(np.arange(a, b))
+            chunks[c] = chunk = (ids[a:b].copy(), means[a:b].copy(), covs[a:b].copy())
+            at.append((chunk[1].ctypes.data, chunk[2].ctypes.data))
+        if at:
+            self._addresses[dirty] = at
         self._dirty[:] = False
-        return MapSnapshot(n, tuple(self._chunks),
-                           np.concatenate(fresh) if fresh else np.zeros(0, np.int64),
+        fresh = (dirty[:, None] * CHUNK + np.arange(CHUNK)).reshape(-1)
+        return MapSnapshot(n, tuple(chunks), fresh[fresh < n],
                            self._addresses[:n_chunks].copy())
 
     def lookup(self, ids: np.ndarray) -> np.ndarray:

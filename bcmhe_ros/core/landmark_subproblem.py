@@ -20,7 +20,7 @@ import numpy as np
 from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import bearing
-from .worker_pool import WorkerPool
+from .worker_pool import JobList, WorkerPool, kept_too_large
 
 
 def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
@@ -135,6 +135,13 @@ class LandmarkStage:
         self._pool = WorkerPool(self.workers, "bcmhe_landmark") if pool is None else pool
         native = isinstance(self._mapped[self.sizes[0]], NativeFunction)
         self._kernels = layout_kernels.kernels() if native else None
+        # solve_rows: the chunk arrays, rows, window states, R^-1 and head, kept between ticks
+        self._buffers = None
+        self._rows = np.zeros(0, np.int64)
+        self._Zc = np.empty((self.window, 3))
+        self._Rc = np.empty((2, 2))
+        self._head = np.zeros(layout_kernels.N_HEAD, np.int64)
+        self._cache: dict = {}
 
     def solve(self, p0, prior_mean, prior_info, Z, Y, A, Rinv):
         """Solve L independent landmark subproblems over a window of W <= N+1 states.
@@ -208,45 +215,70 @@ class LandmarkStage:
         """(P_k,l,j) of the landmarks at map rows ``rows`` (L,), each share laid out and
         written back into ``means`` (the map's l_hat, updated in place) by its own thread in
         C (``core.layout_kernels``): the same inputs and results as :meth:`solve`, bit for
-        bit. ``sources``: the int64 / double arrays the layout reads (``LandmarkSources``);
-        Z: (3, w) window states, w <= the solver's window. ``layout_only``: lay out, do not
-        solve, and return :meth:`laid_out`'s arrays (for tests)."""
+        bit. ``sources``: what the layout reads (``LandmarkSources``); Z: (3, w) window
+        states, w <= the solver's window. ``layout_only``: lay out, do not solve, and return
+        :meth:`laid_out`'s arrays (for tests).
+
+        The chunk arrays and the jobs' address tables are kept from tick to tick (the tables
+        per number of landmarks: they depend on it and on the arrays' addresses only), so a
+        tick writes the rows, the window states and the head, and runs the jobs."""
         L = rows.shape[0]
         if L == 0:
             return
+        if not (means.flags.c_contiguous and means.dtype == np.float64
+                and means.shape[1:] == (2,)):
+            raise ValueError("means must be a C-contiguous (n, 2) float array")
         W, Z = self.window, self._window(Z)
+        if W < sources.n_frames:
+            raise ValueError(f"{sources.n_frames} window frames for a window of {W}")
+        tables = self._tables_for(L, means, layout_only)
+        self._rows[:L] = rows
+        self._Zc[:] = np.asarray(Z, dtype=float).T
+        self._Rc[:] = np.asarray(Rinv, dtype=float).T
+        self._head[:] = sources.with_rows(self._rows)
+        self._pool.run_jobs(tables[1])
+        if layout_only:
+            Lp = tables[0][1]
+            return (tables[0][0],) + tuple(a[:Lp].copy() for a in self._buffers[:5])
+
+    def _tables_for(self, L: int, means, layout_only: bool):
+        """((groups, Lp), per share its jobs) for L landmarks: cached per (L, l_hat's
+        address), rebuilt when the chunk arrays grow."""
+        key = (L, means.ctypes.data, layout_only)
+        got = self._cache.get(key)
+        if got is not None:
+            return got
         groups, Lp = plan_chunks(L, self.workers, self.sizes)
-        P0, PM, out = np.empty((Lp, 2)), np.empty((Lp, 2)), np.empty((Lp, 2))
-        PI, YY, AA = np.empty((Lp, 2, 2)), np.empty((Lp, W, 2)), np.empty((Lp, W))
-        Zc = np.ascontiguousarray(np.asarray(Z, dtype=float).T)
-        Rc = np.ascontiguousarray(np.asarray(Rinv, dtype=float).T)
-        rows = np.ascontiguousarray(rows, dtype=np.int64)
-        kn = self._kernels
-        params, tables = [], []              # alive until run_jobs returns
-        shares = []
+        W = self.window
+        have = 0 if self._buffers is None else self._buffers[0].shape[0]
+        if have < Lp or self._rows.size < L or kept_too_large(have, Lp):
+            cap = max(Lp, min(2 * have, 4 * Lp))
+            self._buffers = (np.empty((cap, 2)), np.empty((cap, 2)), np.empty((cap, 2, 2)),
+                             np.empty((cap, W, 2)), np.empty((cap, W)), np.empty((cap, 2)))
+            self._rows = np.zeros(cap, np.int64)
+            self._cache.clear()
+        if len(self._cache) >= 64:
+            self._cache.clear()
+        P0, PM, PI, YY, AA, out = self._buffers
+        kn, keep, shares = self._kernels, [], []
         for group in groups:
             row, first = group[0][0], group[0][2]
             k = sum(c[3] for c in group)
             padded = sum(c[1] for c in group)
-            par = sources.params(first, k, padded, W)
+            par = np.array([first, k, padded, W], dtype=np.int64)
             back = np.array([first, k, 2], dtype=np.int64)
             at = [x.ctypes.data + x.strides[0] * row for x in (P0, PM, PI, YY, AA, out)]
-            lay_in = np.array([[rows.ctypes.data, par.ctypes.data] + sources.addresses()],
-                              dtype=np.int64)
+            lay_in = np.array([[self._head.ctypes.data, par.ctypes.data]], dtype=np.int64)
             lay_out = np.array([at[:5]], dtype=np.int64)
-            wb_in = np.array([[rows.ctypes.data, back.ctypes.data, at[5]]], dtype=np.int64)
+            wb_in = np.array([[self._rows.ctypes.data, back.ctypes.data, at[5]]], np.int64)
             wb_out = np.array([[means.ctypes.data]], dtype=np.int64)
-            params += [par, back]
-            tables += [lay_in, lay_out, wb_in, wb_out]
-            shares.append([(kn.landmark_inputs, lay_in, lay_out)] + ([] if layout_only else
-                          self._jobs(group, P0, PM, PI, Zc, YY, AA, Rc, out)
-                          + [(kn.scatter_rows, wb_in, wb_out)]))
-        if not (means.flags.c_contiguous and means.dtype == np.float64
-                and means.shape[1:] == (2,)):
-            raise ValueError("means must be a C-contiguous (n, 2) float array")
-        self._pool.run_jobs(shares)
-        if layout_only:
-            return groups, P0, PM, PI, YY, AA
+            keep += [par, back]
+            shares.append(JobList([(kn.landmark_inputs, lay_in, lay_out)] + (
+                [] if layout_only else
+                self._jobs(group, P0, PM, PI, self._Zc, YY, AA, self._Rc, out)
+                + [(kn.scatter_rows, wb_in, wb_out)])))
+        got = self._cache[key] = ((groups, Lp), shares, keep)
+        return got
 
     def _jobs(self, group, P0, PM, PI, Zc, YY, AA, Rc, out) -> list:
         """The compiled calls of one share: its runs of chunks of one size, each run one job

@@ -58,31 +58,39 @@ static int inv2_lu_t(const double *m, double *out) {
     return 0;
 }
 
-enum { FIRST, COUNT, PADDED, WINDOW, N_FRAMES, USE_START, START_K, N_MAP, N_SNAP, SHIFT,
-       N_PAR };
+enum { H_ROWS, H_L_HAT, H_INIT_M, H_INIT_P, H_BORN, H_SNAP, H_WHERE, H_FRAMES, H_N_FRAMES,
+       H_USE_START, H_START_K, H_N_MAP, H_N_SNAP, H_SHIFT, N_HEAD };
+enum { FIRST, COUNT, PADDED, WINDOW, N_PAR };
+enum { F_COUNT, F_ROWS, F_Y, F_WORDS };
 
 /* The inputs of one share's landmark subproblems: landmarks first .. first+count-1 of the
    seen (map rows rows[]), into padded rows 0 .. padded-1 of the share's arrays.
-   arg: 0 rows (int64), 1 par (int64, N_PAR), 2 l_hat (n_map x 2), 3 initial means,
-        4 initial covariances (n_map x 4), 5 born (int64), 6 / 7 the window-start snapshot's
-        chunk addresses of means / covariances (int64), 8 where (int64 n_map: map row -> place
-        among the seen, -1), 9 frame sizes (int64, N_FRAMES <= W), 10 / 11 frame rows /
-        bearings addresses.
+   arg: 0 head (int64, N_HEAD: what the tick's shares read, see H_*): the seen rows (int64),
+        l_hat (n_map x 2), the initial means and covariances (n_map x 4), born (int64), the
+        window-start snapshot's chunk addresses (n_snap chunks x 2: means, covariances),
+        where (int64 n_map: map row -> place among the seen, -1), the window's frames
+        (N_FRAMES <= W rows of F_WORDS: count, rows address, bearings address), their
+        number, whether the priors come from the snapshot, its tick, n_map, n_snap, and
+        log2 of the snapshot's chunk rows;
+        1 par (int64, N_PAR): this share's first, count, padded and the window W.
    res: 0 p0 (padded x 2), 1 prior mean, 2 prior information (column-major 2x2 blocks),
         3 Y (padded x W x 2), 4 A (padded x W).
    Returns 0; 1 a seen row outside the map; 2 a singular prior covariance; 3 a landmark older
    than the window start beyond the snapshot; 4 + f a row of window frame f outside the map
    (nothing is read out of bounds; the share's later jobs, its write-back, do not run). */
 int bcmhe_landmark_inputs(const double **arg, double **res, void *iw, double *w, int mem) {
-    const int64_t *rows = (const int64_t *) arg[0], *par = (const int64_t *) arg[1];
-    const double *l_hat = arg[2], *init_m = arg[3], *init_P = arg[4];
-    const int64_t *born = (const int64_t *) arg[5];
-    const int64_t *snap_m = (const int64_t *) arg[6], *snap_P = (const int64_t *) arg[7];
-    const int64_t *where = (const int64_t *) arg[8], *sizes = (const int64_t *) arg[9];
-    const int64_t *idx_at = (const int64_t *) arg[10], *y_at = (const int64_t *) arg[11];
+    const int64_t *head = (const int64_t *) arg[0], *par = (const int64_t *) arg[1];
+    const int64_t *rows = (const int64_t *) (intptr_t) head[H_ROWS];
+    const double *l_hat = (const double *) (intptr_t) head[H_L_HAT];
+    const double *init_m = (const double *) (intptr_t) head[H_INIT_M];
+    const double *init_P = (const double *) (intptr_t) head[H_INIT_P];
+    const int64_t *born = (const int64_t *) (intptr_t) head[H_BORN];
+    const int64_t *snap = (const int64_t *) (intptr_t) head[H_SNAP];
+    const int64_t *where = (const int64_t *) (intptr_t) head[H_WHERE];
+    const int64_t *frames = (const int64_t *) (intptr_t) head[H_FRAMES];
     double *p0 = res[0], *pm = res[1], *pi = res[2], *Y = res[3], *A = res[4];
     int64_t first = par[FIRST], n = par[COUNT], padded = par[PADDED], W = par[WINDOW];
-    int64_t n_map = par[N_MAP];
+    int64_t n_map = head[H_N_MAP], shift = head[H_SHIFT];
     for (int64_t i = 0; i < padded; i++) {
         for (int64_t j = 0; j < 2 * W; j++)
             Y[i * 2 * W + j] = 0.0;
@@ -100,22 +108,23 @@ int bcmhe_landmark_inputs(const double **arg, double **res, void *iw, double *w,
         p0[2 * i] = l_hat[2 * r];
         p0[2 * i + 1] = l_hat[2 * r + 1];
         const double *m = init_m + 2 * r, *P = init_P + 4 * r;
-        if (par[USE_START] && born[r] <= par[START_K]) {   /* l_hat, Pi_jj at k - N */
-            if (r >= par[N_SNAP])
+        if (head[H_USE_START] && born[r] <= head[H_START_K]) {   /* l_hat, Pi_jj at k - N */
+            if (r >= head[H_N_SNAP])
                 return 3;
-            int64_t c = r >> par[SHIFT], o = r & (((int64_t) 1 << par[SHIFT]) - 1);
-            m = (const double *) (intptr_t) snap_m[c] + 2 * o;
-            P = (const double *) (intptr_t) snap_P[c] + 4 * o;
+            int64_t c = r >> shift, o = r & (((int64_t) 1 << shift) - 1);
+            m = (const double *) (intptr_t) snap[2 * c] + 2 * o;
+            P = (const double *) (intptr_t) snap[2 * c + 1] + 4 * o;
         }
         pm[2 * i] = m[0];
         pm[2 * i + 1] = m[1];
         if (inv2_lu_t(P, pi + 4 * i))
             return 2;
     }
-    for (int64_t f = 0; f < par[N_FRAMES]; f++) {   /* the window's bearings of these */
-        const int64_t *idx = (const int64_t *) (intptr_t) idx_at[f];
-        const double *y = (const double *) (intptr_t) y_at[f];
-        for (int64_t i = 0; i < sizes[f]; i++) {
+    for (int64_t f = 0; f < head[H_N_FRAMES]; f++) {   /* the window's bearings of these */
+        const int64_t *fr = frames + F_WORDS * f;
+        const int64_t *idx = (const int64_t *) (intptr_t) fr[F_ROWS];
+        const double *y = (const double *) (intptr_t) fr[F_Y];
+        for (int64_t i = 0; i < fr[F_COUNT]; i++) {
             if (idx[i] < 0 || idx[i] >= n_map)
                 return 4 + f;
             int64_t place = where[idx[i]] - first;
@@ -129,15 +138,25 @@ int bcmhe_landmark_inputs(const double **arg, double **res, void *iw, double *w,
     return 0;
 }
 
-/* One chunk of the state subproblem's bearing rows (P_k,z): l_hat of map rows rows[i], the
-   bearings y[i] and association 1 for i < count, zeros up to size (padding).
-   arg: 0 rows (int64), 1 par (int64: count, size, n_map), 2 l_hat (n_map x 2), 3 y (count x 2);
-   res: 0 L (size x 2), 1 Y (size x 2), 2 A (size). Returns 0, or 2 a row outside the map. */
+/* One chunk of the state subproblem's bearing rows (P_k,z): rows j0 .. j0+size-1 of window
+   frame t: l_hat of their map rows, their bearings and association 1 (zeros past the frame's
+   end: padding).
+   arg: 0 head (int64: the frames' table (rows of F_WORDS: count, rows address, bearings
+        address), their number, the address of l_hat (n_map x 2), n_map),
+        1 par (int64: t, j0, size);
+   res: 0 L (size x 2), 1 Y (size x 2), 2 A (size). Returns 0, or 2 a row outside the map or
+   a chunk outside the frames. */
 int bcmhe_state_rows(const double **arg, double **res, void *iw, double *w, int mem) {
-    const int64_t *rows = (const int64_t *) arg[0], *par = (const int64_t *) arg[1];
-    const double *l_hat = arg[2], *y = arg[3];
+    const int64_t *head = (const int64_t *) arg[0], *par = (const int64_t *) arg[1];
+    int64_t t = par[0], j0 = par[1], size = par[2], n_map = head[3];
+    if (t < 0 || t >= head[1] || j0 < 0)
+        return 2;
+    const int64_t *fr = (const int64_t *) (intptr_t) head[0] + F_WORDS * t;
+    const int64_t *rows = (const int64_t *) (intptr_t) fr[F_ROWS] + j0;
+    const double *y = (const double *) (intptr_t) fr[F_Y] + 2 * j0;
+    const double *l_hat = (const double *) (intptr_t) head[2];
+    int64_t n = fr[F_COUNT] - j0 < size ? fr[F_COUNT] - j0 : size;
     double *L = res[0], *Y = res[1], *A = res[2];
-    int64_t n = par[0], size = par[1], n_map = par[2];
     for (int64_t i = 0; i < size; i++) {
         if (i < n) {
             int64_t r = rows[i];
@@ -211,47 +230,74 @@ if 1 << CHUNK_SHIFT != CHUNK:
     raise ImportError(f"landmark_map.CHUNK = {CHUNK} is not a power of two")
 
 
-class LandmarkSources:
-    """What the layout of (P_k,l,j) reads, as the kernel's arguments 2-11: the map (l_hat,
-    initialisations, birth ticks), the window-start snapshot (None at tick 0: the priors are
-    then the initialisations), ``where`` (map row -> place among the seen) and the
-    window's frames (rows, bearings). Keeps every array alive while jobs may read it."""
+F_WORDS = 3
+"""Words of a window frame's row in a frame table: its count, the address of its map rows
+(int64) and of its bearings ((count, 2) doubles)."""
+N_HEAD = 14
 
-    def __init__(self, lmap, start, where: np.ndarray, frames):
-        self._keep = [np.ascontiguousarray(a, dtype=t) for a, t in (
-            (lmap.means, float), (lmap.initial_means, float), (lmap.initial_covariances, float),
-            (lmap.born, np.int64))]
-        if start is not None:
-            snap = np.ascontiguousarray(start.landmarks.chunk_addresses)
-            self._keep += [np.ascontiguousarray(snap[:, 0]), np.ascontiguousarray(snap[:, 1])]
+
+def frame_row(rows: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The frame-table row of one window frame: (count, rows address, bearings address).
+    The arrays must be C-contiguous (int64 rows, (count, 2) float bearings) and stay alive
+    while a kernel may read them (a window record keeps them)."""
+    if not (rows.dtype == np.int64 and rows.ndim == 1 and rows.flags.c_contiguous):
+        raise ValueError("a window frame's rows must be a C-contiguous int64 vector")
+    if y.shape != (rows.size, 2):
+        raise ValueError("a window frame's rows and bearings differ in number")
+    if not (y.dtype == np.float64 and y.flags.c_contiguous):
+        raise ValueError("a window frame's bearings must be a C-contiguous float array")
+    return np.array([rows.size, rows.ctypes.data, y.ctypes.data], np.int64)
+
+
+def frame_table(frames) -> tuple:
+    """(table (F, F_WORDS) int64, the arrays it points to) of window frames (rows, y),
+    made C-contiguous; keep the arrays alive while the table is read."""
+    keep = [(np.ascontiguousarray(r, dtype=np.int64).reshape(-1),
+             np.ascontiguousarray(y, dtype=float)) for r, y in frames]
+    table = np.array([frame_row(r, y) for r, y in keep], np.int64).reshape(-1, F_WORDS)
+    return table, keep
+
+
+class LandmarkSources:
+    """What the layout of (P_k,l,j) reads, as the kernel's head (argument 0): the seen rows,
+    the map (l_hat, initialisations, birth ticks), the window-start snapshot (None at tick 0:
+    the priors are then the initialisations), ``where`` (map row -> place among the seen) and
+    the window's frames (rows, bearings), or their frame table (``frame_row`` of each) if
+    ``table`` is given. Keeps every array alive while jobs may read it."""
+
+    def __init__(self, lmap, start, where: np.ndarray, frames, table=None):
+        if table is None:                  # the frames' own table (arrays kept alive here)
+            table, kept = frame_table(frames)
         else:
-            self._keep += [np.zeros(1, np.int64), np.zeros(1, np.int64)]
-        idx = [np.ascontiguousarray(f[0], dtype=np.int64) for f in frames]
-        ys = [np.ascontiguousarray(f[1], dtype=float) for f in frames]
-        if any(y.shape != (a.size, 2) for a, y in zip(idx, ys)):
-            raise ValueError("a window frame's rows and bearings differ in number")
+            kept = frames
+        table = np.ascontiguousarray(table, dtype=np.int64)
         if where.dtype != np.int64 or not where.flags.c_contiguous or where.size < len(lmap):
             raise ValueError("where must be a C-contiguous int64 array over the map's rows")
-        self._keep += [where, np.array([a.size for a in idx], dtype=np.int64),
-                       np.array([a.ctypes.data for a in idx], np.int64),
-                       np.array([y.ctypes.data for y in ys], np.int64), idx, ys]
-        self._head = [len(lmap), 1 if start is not None else 0,
-                      start.k if start is not None else 0,
-                      start.landmarks.n if start is not None else 0]
-        self.n_frames = len(frames)
-        self._at = [a.ctypes.data for a in self._keep[:10]]
+        maps = [np.ascontiguousarray(a, dtype=t) for a, t in (
+            (lmap.means, float), (lmap.initial_means, float), (lmap.initial_covariances, float),
+            (lmap.born, np.int64))]
+        snap = np.ascontiguousarray(start.landmarks.chunk_addresses, dtype=np.int64) \
+            if start is not None else np.zeros((1, 2), np.int64)
+        self._keep = [maps, snap, where, table, kept]
+        self.n_frames = table.shape[0]
+        self.head = np.array([0] + [a.ctypes.data for a in maps]
+                             + [snap.ctypes.data, where.ctypes.data, table.ctypes.data,
+                                self.n_frames, 1 if start is not None else 0,
+                                start.k if start is not None else 0, len(lmap),
+                                start.landmarks.n if start is not None else 0, CHUNK_SHIFT],
+                             dtype=np.int64)
+
+    def with_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The head, reading the seen rows from ``rows`` (C-contiguous int64, alive while
+        the jobs run)."""
+        self.head[0] = rows.ctypes.data
+        return self.head
 
     def params(self, first: int, count: int, padded: int, W: int) -> np.ndarray:
-        """par of one share (layout in the C: FIRST ... SHIFT)."""
+        """par of one share (layout in the C: FIRST ... WINDOW)."""
         if W < self.n_frames:
             raise ValueError(f"{self.n_frames} window frames for a window of {W}")
-        n_map, use_start, start_k, n_snap = self._head
-        return np.array([first, count, padded, W, self.n_frames, use_start, start_k, n_map,
-                         n_snap, CHUNK_SHIFT], dtype=np.int64)
-
-    def addresses(self) -> list:
-        """The addresses of arguments 2-11."""
-        return list(self._at)
+        return np.array([first, count, padded, W], dtype=np.int64)
 
 
 class Kernel:
@@ -292,9 +338,9 @@ class Kernel:
 
 
 def _bind(lib) -> SimpleNamespace:
-    return SimpleNamespace(landmark_inputs=Kernel(lib, "bcmhe_landmark_inputs", 12, 5),
+    return SimpleNamespace(landmark_inputs=Kernel(lib, "bcmhe_landmark_inputs", 2, 5),
                            scatter_rows=Kernel(lib, "bcmhe_scatter_rows", 3, 1),
-                           state_rows=Kernel(lib, "bcmhe_state_rows", 4, 3),
+                           state_rows=Kernel(lib, "bcmhe_state_rows", 2, 3),
                            arrival_rows=Kernel(lib, "bcmhe_arrival_rows", 4, 2), lib=lib)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from . import layout_kernels
 from .casadi_eval import NativeFunction
 from .models import bearing
-from .worker_pool import WorkerPool
+from .worker_pool import JobList, WorkerPool, kept_too_large
 
 CHUNK = 128
 BIG_CHUNK = 1024
@@ -100,11 +100,19 @@ class StateStage:
         self.models = models
         self.bearing_weight = bearing_weight
         # z (input 0) is shared by the chunk (one window state); all three outputs are summed.
+        # With a constant bearing weight S (input 4) is shared too: read once per chunk, not
+        # per bearing (the same values, so the same sums, with 4 doubles less per bearing to
+        # stream)
         block = build_bearing_block()
-        self._chunk = dict(zip((CHUNK, BIG_CHUNK), NativeFunction.many(
-            [block.map(f"state_bearings_{n}", "serial", n, [0], [0, 1, 2])
-             for n in (CHUNK, BIG_CHUNK)], compile_functions)))
+        sizes = (CHUNK, BIG_CHUNK)
+        maps = NativeFunction.many(
+            [block.map(f"state_bearings_{n}", "serial", n, [0], [0, 1, 2]) for n in sizes]
+            + [block.map(f"state_bearings_const_{n}", "serial", n, [0, 4], [0, 1, 2])
+               for n in sizes], compile_functions)
+        self._chunk = dict(zip(sizes, maps[:2]))
+        self._chunk_const = dict(zip(sizes, maps[2:]))
         self._native = isinstance(self._chunk[CHUNK], NativeFunction)
+        self._S_const = np.ascontiguousarray(sqrt_information(R_vis).T)   # column-major S
         self.workers = int(workers)
         self._own_pool = pool is None           # a shared pool is closed by its owner
         self._pool = WorkerPool(self.workers, "bcmhe_state") if pool is None else pool
@@ -113,6 +121,15 @@ class StateStage:
         # S^T of a constant bearing weight, for the largest chunk: every chunk reads it
         self._St_const = np.empty((BIG_CHUNK, 2, 2))
         self._St_const[:] = self.S_vis.T
+        # the C layout's chunk arrays, sums, linearisation point, frame table and head, kept
+        # between solves, and its job tables per chunk plan (``_tables_for``)
+        self._rows_cap = 0
+        self._buffers = None
+        self._sums = (np.empty((0, 9)), np.empty((0, 3)), np.empty(0))
+        self._Zc = np.empty((0, 3))
+        self._frames = np.zeros((0, layout_kernels.F_WORDS), np.int64)
+        self._head = np.zeros(4, np.int64)
+        self._cache: dict = {}
 
     def close(self):
         if self._own_pool:
@@ -141,43 +158,51 @@ class StateStage:
             self._inertial_H[W] = H
         return H
 
-    def solve(self, Z0, z_prior, P_prior, U, frames, means=None):
+    @property
+    def lays_out_in_c(self) -> bool:
+        """Whether :meth:`solve` with ``means`` lays out the chunks in C on the pool threads
+        (compiled chunks, ``layout_kernels``, the constant bearing weight)."""
+        return self._kernels is not None and self.bearing_weight != "landmark_inflated"
+
+    def solve(self, Z0, z_prior, P_prior, U, frames, means=None, frame_table=None,
+              alongside=None):
         """Z0: (W, 3) warm start; U: (W-1, 3); frames: per state (Lm (n,2), Y (n,2), P_ll
         (n,2,2)); P_ll is read only with ``bearing_weight='landmark_inflated'`` (else None).
         With ``means`` (the map's l_hat, (n_map, 2)) each frame's Lm is instead the map rows
-        of its landmarks, gathered straight into the chunks' layout (one copy, not two).
+        of its landmarks, read straight into the chunks' layout; ``frame_table``: the frames'
+        ``layout_kernels.frame_row``s, if the caller has them. ``alongside``: a list of
+        shares of jobs that do not depend on this solve (the arrival cost's chunks); while
+        this thread does a Gauss-Newton step's serial part, the pool thread that just
+        evaluated its share runs the next of them, taken off the front of the list (only
+        when the evaluation itself runs over the workers); the caller runs what is left.
 
         Returns zeta* as (W, 3) and the cost at the last linearisation point.
         """
         W = Z0.shape[0]
         U = np.asarray(U, float).reshape(-1, 3)
-        counts = np.array([len(f[0]) for f in frames], dtype=np.int64)
-        n = int(counts.sum())
+        counts = [len(f[0]) for f in frames]
         plan = plan_state_chunks(counts)
+        if means is not None and self.lays_out_in_c and plan:
+            return self._solve_laid_out_in_c(Z0, z_prior, P_prior, U, frames, means,
+                                             frame_table, plan, alongside)
         n_chunks = len(plan)
         state_of = np.array([c[0] for c in plan], dtype=np.int64)
         first = [next((r for t, r, _ in plan if t == s), 0) for s in range(W)]
         cap = plan[-1][1] + plan[-1][2] if plan else 0
-        # constant weights and l_hat from the map: each share lays out its own chunks in C
-        in_c = self._kernels is not None and means is not None \
-            and self.bearing_weight != "landmark_inflated"
-        if in_c:
-            Lb, Yb, Ab = np.empty((cap, 2)), np.empty((cap, 2)), np.empty(cap)
-        else:
-            Lb, Yb, Ab = np.zeros((cap, 2)), np.zeros((cap, 2)), np.zeros(cap)
-            for (Lm, Y, _P), a, c in zip(frames, first, counts.tolist()):
-                if means is None:
-                    Lb[a:a + c] = Lm
-                else:
-                    np.take(means, Lm, axis=0, out=Lb[a:a + c])
-                Yb[a:a + c], Ab[a:a + c] = Y, 1.0
+        Lb, Yb, Ab = np.zeros((cap, 2)), np.zeros((cap, 2)), np.zeros(cap)
+        for (Lm, Y, _P), a, c in zip(frames, first, counts):
+            if means is None:
+                Lb[a:a + c] = Lm
+            else:
+                np.take(means, Lm, axis=0, out=Lb[a:a + c])
+            Yb[a:a + c], Ab[a:a + c] = Y, 1.0
         if self.bearing_weight != "landmark_inflated":
             St = None                       # every chunk reads the one constant S^T block
         else:
             St = np.empty((cap, 2, 2))                     # S^T: column-major 2x2 blocks
             St[:] = np.eye(2)
-        if St is not None and n:
-            rows = np.concatenate([a + np.arange(c) for a, c in zip(first, counts.tolist())])
+        if St is not None and sum(counts):
+            rows = np.concatenate([a + np.arange(c) for a, c in zip(first, counts)])
             t_of = np.repeat(np.arange(W), counts)
             St[rows] = np.swapaxes(self._weights(Z0[t_of], Lb[rows],
                                                  np.concatenate([f[2] for f in frames])), 1, 2)
@@ -187,24 +212,27 @@ class StateStage:
         JtJ = np.empty((n_chunks, 9))
         Jtr = np.empty((n_chunks, 3))
         cost_c = np.empty(n_chunks)
+        Zc = np.empty((W, 3))                   # the linearisation point the chunks read
+        shares = self._shares(plan)
+        jobs = self._jobs(shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
+        return self._gauss_newton(Z0, z_prior, P_prior, U, seg, Zc, JtJ, Jtr, cost_c,
+                                  lambda it: self._evaluate(jobs, plan, Zc, Lb, Yb, Ab, St, JtJ,
+                                                            Jtr, cost_c))
+
+    def _gauss_newton(self, Z0, z_prior, P_prior, U, seg, Zc, JtJ, Jtr, cost_c, evaluate):
+        """``iterations`` Gauss-Newton steps of (P_k,z): ``evaluate(it)`` writes the chunks'
+        J^T J, J^T r and cost at the point in Zc; seg (W, chunks) sums them per state."""
+        W = Z0.shape[0]
         I_prior = np.linalg.inv(P_prior)
         I_prior = 0.5 * (I_prior + I_prior.T)
         H0 = self._inertial_hessian(W).copy()
         H0[:3, :3] += I_prior
         diag = np.arange(W)
         Z = np.array(Z0, dtype=float)
-        Zc = np.empty((W, 3))                   # the linearisation point the chunks read
-        shares = self._shares(plan)
-        jobs = self._jobs(shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c)
-        first_jobs = jobs
-        if in_c and plan:
-            layout, _alive = self._layout_jobs(shares, plan, first, frames, means, Lb, Yb, Ab)
-            first_jobs = [lay + run for lay, run in zip(layout, jobs)]
         cost = np.nan
         for it in range(self.iterations):
             Zc[:] = Z
-            self._evaluate(first_jobs if it == 0 else jobs, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr,
-                           cost_c)
+            evaluate(it)
             # column-major 3x3 per chunk -> row-major per state
             blocks = (seg @ JtJ).reshape(W, 3, 3).transpose(0, 2, 1)
             g = seg @ Jtr
@@ -221,6 +249,86 @@ class StateStage:
             Z = Z + np.linalg.solve(H, -g.reshape(-1)).reshape(W, 3)
         return Z, cost
 
+    def _solve_laid_out_in_c(self, Z0, z_prior, P_prior, U, frames, means, frame_table, plan,
+                             alongside=None):
+        """:meth:`solve` with each share laying out its chunks in C (``state_rows``) before
+        its first evaluation, into chunk arrays and with job tables kept between solves (per
+        chunk plan): a solve writes the frame table and the head, then iterates."""
+        if not (means.dtype == np.float64 and means.flags.c_contiguous
+                and means.shape[1:] == (2,)):
+            raise ValueError("means must be a C-contiguous float array")
+        keep = None
+        if frame_table is None:
+            frame_table, keep = layout_kernels.frame_table([(f[0], f[1]) for f in frames])
+        W = Z0.shape[0]
+        tables = self._tables_for(W, plan)
+        self._frames[:W] = frame_table
+        self._head[:] = (self._frames.ctypes.data, W, means.ctypes.data, means.shape[0])
+        seg, first_jobs, jobs, n_chunks, _alive = tables
+        JtJ, Jtr, cost_c = (x[:n_chunks] for x in self._sums)
+        Zc = self._Zc[:W]
+
+        gaps = alongside if alongside is not None and len(jobs) > 1 else []
+
+        def evaluate(it):
+            self._pool.run_jobs(first_jobs if it == 0 else jobs)
+            if gaps and self._pool.start_jobs(gaps[0]):   # runs during this step's numpy
+                del gaps[0]
+
+        try:
+            out = self._gauss_newton(Z0, z_prior, P_prior, U, seg, Zc, JtJ, Jtr, cost_c,
+                                     evaluate)
+        finally:
+            self._pool.finish_jobs()       # nothing of it still runs when this returns
+        del keep                            # the frames' arrays were read (run_jobs returned)
+        return out
+
+    def _tables_for(self, W: int, plan) -> tuple:
+        """(seg, the first iteration's jobs (layout and evaluation), the other iterations'
+        jobs, chunks) of a chunk plan, cached per (W, plan); the chunk arrays they address
+        are kept (grown by doubling, which drops the cache)."""
+        key = (W, tuple(plan))
+        got = self._cache.get(key)
+        if got is not None:
+            return got
+        n_chunks = len(plan)
+        cap = plan[-1][1] + plan[-1][2]
+        if self._rows_cap < cap or self._sums[0].shape[0] < n_chunks or self._Zc.shape[0] < W \
+                or kept_too_large(self._rows_cap, cap):
+            self._rows_cap = max(cap, min(2 * self._rows_cap, 4 * cap))
+            self._buffers = (np.empty((self._rows_cap, 2)), np.empty((self._rows_cap, 2)),
+                             np.empty(self._rows_cap))
+            n = max(n_chunks, 2 * self._sums[0].shape[0])
+            self._sums = (np.empty((n, 9)), np.empty((n, 3)), np.empty(n))
+            w = max(W, 2 * self._Zc.shape[0])
+            self._Zc, self._frames = np.empty((w, 3)), np.zeros((w, layout_kernels.F_WORDS),
+                                                                 np.int64)
+            self._cache.clear()
+        if len(self._cache) >= 64:
+            self._cache.clear()
+        Lb, Yb, Ab = self._buffers
+        JtJ, Jtr, cost_c = (x[:n_chunks] for x in self._sums)
+        seg = np.zeros((W, n_chunks))
+        seg[[c[0] for c in plan], np.arange(n_chunks)] = 1.0
+        shares = self._shares(plan)
+        jobs = self._jobs(shares, plan, self._Zc, Lb, Yb, Ab, None, JtJ, Jtr, cost_c)
+        # per chunk (state t, first row within its frame, size): a state's chunks follow
+        # each other, so the first row is where its first chunk starts
+        starts = {}
+        par = np.array([(t, r - starts.setdefault(t, r), size) for t, r, size in plan],
+                       dtype=np.int64)
+        r = np.array([c[1] for c in plan], dtype=np.int64)
+        ins = np.stack([np.full(n_chunks, self._head.ctypes.data, np.int64),
+                        par.ctypes.data + 24 * np.arange(n_chunks)], 1)
+        outs = np.stack([Lb.ctypes.data + 16 * r, Yb.ctypes.data + 16 * r,
+                         Ab.ctypes.data + 8 * r], 1)
+        layout = [[(self._kernels.state_rows, ins[sh.start:sh.stop], outs[sh.start:sh.stop])]
+                  for sh in shares]
+        first_jobs = [JobList(lay + run) for lay, run in zip(layout, jobs)]
+        jobs = [JobList(run) for run in jobs]
+        got = self._cache[key] = (seg, first_jobs, jobs, n_chunks, (par, ins, outs))
+        return got
+
     def _shares(self, plan) -> list:
         """Contiguous runs of chunk indices, one per worker, balanced by rows (one run below
         PARALLEL_MIN_ROWS rows)."""
@@ -235,32 +343,6 @@ class StateStage:
         cuts.append(n)
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
-    def _layout_jobs(self, shares, plan, first, frames, means, Lb, Yb, Ab):
-        """Per share, one ``layout_kernels.state_rows`` job over its chunks: l_hat of each
-        chunk's map rows, its bearings and association into Lb, Yb, Ab (padding zeroed), so
-        the layout runs in parallel before the share's first evaluation. Returns (jobs, the
-        arrays the jobs read, to keep alive)."""
-        rows = [np.ascontiguousarray(f[0], dtype=np.int64) for f in frames]
-        ys = [np.ascontiguousarray(f[1], dtype=float) for f in frames]
-        if any(y.shape != (a.size, 2) for a, y in zip(rows, ys)):
-            raise ValueError("a window frame's rows and bearings differ in number")
-        if not (means.dtype == np.float64 and means.flags.c_contiguous):
-            raise ValueError("means must be a C-contiguous float array")
-        t, r, size = np.array(plan, dtype=np.int64).T
-        j0 = r - np.array(first, dtype=np.int64)[t]          # first row within its frame
-        n = np.array([a.size for a in rows], dtype=np.int64)[t]
-        par = np.stack([np.minimum(size, n - j0), size, np.full(t.size, means.shape[0])], 1)
-        par = np.ascontiguousarray(par)
-        rows_at = np.array([a.ctypes.data for a in rows], np.int64)[t] + 8 * j0
-        y_at = np.array([y.ctypes.data for y in ys], np.int64)[t] + 16 * j0
-        ins = np.stack([rows_at, par.ctypes.data + 24 * np.arange(t.size),
-                        np.full(t.size, means.ctypes.data, np.int64), y_at], 1)
-        outs = np.stack([Lb.ctypes.data + 16 * r, Yb.ctypes.data + 16 * r,
-                         Ab.ctypes.data + 8 * r], 1)
-        kernel = self._kernels.state_rows
-        jobs = [[(kernel, ins[sh.start:sh.stop], outs[sh.start:sh.stop])] for sh in shares]
-        return jobs, (rows, ys, par, ins, outs)
-
     def _jobs(self, shares, plan, Zc, Lb, Yb, Ab, St, JtJ, Jtr, cost_c):
         """Per share, the compiled calls of its chunks (``WorkerPool.run_jobs``): runs of one
         chunk size, each one compiled loop over the chunks' input / output addresses. Built
@@ -272,8 +354,9 @@ class StateStage:
         t, r, sizes = np.array(plan, dtype=np.int64).T       # per chunk: state, row, size
         c = np.arange(len(plan), dtype=np.int64)
         # addresses of each chunk's inputs and outputs (8-byte doubles, C order)
-        s_at = np.full(len(plan), self._St_const.ctypes.data, np.int64) if St is None \
+        s_at = np.full(len(plan), self._S_const.ctypes.data, np.int64) if St is None \
             else St.ctypes.data + 32 * r
+        chunk = self._chunk_const if St is None else self._chunk
         ins = np.stack([z0 + 24 * t, l0 + 16 * r, y0 + 16 * r, a0 + 8 * r, s_at], 1)
         outs = np.stack([o0 + 72 * c, o1 + 24 * c, o2 + 8 * c], 1)
         size = sizes.tolist()
@@ -284,7 +367,7 @@ class StateStage:
                 b = a + 1
                 while b < end and size[b] == size[a]:
                     b += 1
-                out.append((self._chunk[size[a]], ins[a:b], outs[a:b]))
+                out.append((chunk[size[a]], ins[a:b], outs[a:b]))
                 a = b
             return out
 

@@ -28,6 +28,8 @@ class TickRecord:
     seen: np.ndarray             # (M,) landmark indices seen at k
     bearings: np.ndarray         # (M,2)
     landmarks: Optional[MapSnapshot]  # l_hat_k and Pi_jj,k of every known landmark
+    frame_row: Optional[np.ndarray] = None   # (count, seen address, bearings address) for
+    #                                          the C layouts (core.layout_kernels.frame_row)
 
 
 class Window:

@@ -38,6 +38,38 @@ WAIT_SLICE = 0.01
 """The caller's wait for a pool thread re-enters its spin every this many seconds."""
 
 
+KEPT_MIN_ROWS = 4096
+"""Chunk arrays a stage keeps between ticks are re-made smaller when a tick needs less than
+a sixteenth of them (and they hold more than this many rows): a tick that saw the whole map
+once (a bag's first frame) does not leave its arrays held for the rest of the run."""
+
+
+def kept_too_large(have: int, need: int) -> bool:
+    """Whether kept chunk arrays of ``have`` rows are too large for ``need`` rows."""
+    return have > KEPT_MIN_ROWS and have > 16 * need
+
+
+class JobList(list):
+    """A share of jobs (``(function, in_table, out_table)``) that is run again and again (a
+    stage's cached tables): the job words each thread runs it with are made once and kept."""
+
+    def __init__(self, jobs=()):
+        super().__init__(jobs)
+        self.words: dict = {}
+
+
+def _words(jobs, slot) -> np.ndarray:
+    """The ``gil_free`` job words of a share for thread ``slot`` (kept on a JobList)."""
+    cache = getattr(jobs, "words", None)
+    words = cache.get(slot) if cache is not None else None
+    if words is None:
+        words = np.array([f.job(ins, outs, slot) for f, ins, outs in jobs if ins.shape[0]],
+                         dtype=np.int64).reshape(-1, gf.JOB_WORDS)
+        if cache is not None:
+            cache[slot] = words
+    return words
+
+
 class _PoolThread:
     """One pool thread and its control block (``core.gil_free``): the caller writes POSTED,
     KIND, N_JOBS and the jobs; the thread writes DONE and CODE."""
@@ -69,8 +101,7 @@ class _PoolThread:
     def post_jobs(self, jobs):
         """jobs: [(NativeFunction, in_table, out_table)], run in order."""
         self.collect()                      # the last task is done (also after an interrupt)
-        words = np.array([f.job(ins, outs, self.slot) for f, ins, outs in jobs
-                          if ins.shape[0]], dtype=np.int64).reshape(-1, gf.JOB_WORDS)
+        words = _words(jobs, self.slot)
         self.ctl[gf.N_JOBS] = words.shape[0]
         self.ctl[gf.JOBS] = words.ctypes.data
         self._keep = (jobs, words)          # alive until collected
@@ -138,6 +169,7 @@ class WorkerPool:
         """Start the pool threads (again in a forked child, which has none of its parent's)."""
         self._pid = os.getpid()
         self._threads, self._pool = [], None
+        self._pending = False                   # a start_jobs share not yet finished
         if self.workers > 1:
             lib = gf.library()
             if lib is not None:
@@ -175,6 +207,7 @@ class WorkerPool:
         """[fn(s) for s in shares], the first on this thread, the rest on the pool; every
         share has finished when this returns, also when one raised (then it re-raises the
         first error in share order)."""
+        self.finish_jobs()
         if not self.parallel or len(shares) <= 1:
             return [fn(s) for s in shares]
         self._alive()
@@ -205,13 +238,23 @@ class WorkerPool:
 
     def run_jobs(self, shares: Sequence):
         """Each share: [(NativeFunction, in_table, out_table)], evaluated row by row
-        (``call_many``); share 0 on this thread, the others on the pool threads in C. Raises
+        (``call_many``); share 0 on this thread, the others on the pool threads, each share
+        in one C loop (``gil_free.run_jobs``; a :class:`JobList` keeps its job words). Raises
         RuntimeError if an evaluation failed, after every share has finished."""
-        def here(share):
-            for f, ins, outs in share:
-                f.call_many(ins, outs)
+        lib = gf.library()
+
+        def here(share):                    # this thread's share: one C call, GIL released
+            if lib is None:
+                for f, ins, outs in share:
+                    f.call_many(ins, outs)
+                return
+            words = _words(share, ("caller", threading.get_ident()))
+            code = lib.run_jobs(words.ctypes.data, words.shape[0]) if words.shape[0] else 0
+            if code != 0:
+                raise RuntimeError(f"a compiled evaluation failed (code {code})")
 
         self._alive()
+        self.finish_jobs()
         if not self._threads or len(shares) <= 1:
             self.run(here, shares)
             return
@@ -230,7 +273,34 @@ class WorkerPool:
         if failed:
             raise RuntimeError(f"a compiled evaluation on a pool thread failed (code {failed[0]})")
 
+    def start_jobs(self, jobs) -> bool:
+        """Post one share of jobs (as for ``run_jobs``) to the first pool thread and return at
+        once, so it runs while this thread does other work (a stage's serial step): True, or
+        False (nothing posted) without a spinning pool thread. ``finish_jobs`` waits for it
+        and raises its error; ``run`` and ``run_jobs`` finish it first. The jobs' arrays must
+        stay alive and unread-by-anyone-writing until then."""
+        self._alive()
+        if not self._threads:
+            return False
+        self.finish_jobs()
+        self._used = True
+        self._threads[0].post_jobs(jobs)
+        self._pending = True
+        return True
+
+    def finish_jobs(self):
+        """Wait for the share ``start_jobs`` posted (nothing if none is pending); raises
+        RuntimeError if one of its evaluations failed."""
+        if not self._pending:
+            return
+        self._pending = False
+        t = self._threads[0]
+        t.collect()
+        if t.code() != 0:
+            raise RuntimeError(f"a compiled evaluation on a pool thread failed (code {t.code()})")
+
     def close(self):
+        self._pending = False
         for t in self._threads:
             t.close()
         self._threads = []

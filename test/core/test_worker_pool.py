@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from bcmhe_ros.core.worker_pool import WorkerPool
+from bcmhe_ros.core.worker_pool import JobList, WorkerPool
 
 
 def test_results_in_order_first_share_on_the_caller():
@@ -168,6 +168,15 @@ def test_run_jobs_evaluates_compiled_chunks_in_c_on_the_pool_threads():
             pool.run_jobs([[(native, ins[i:i + 1], outs[i:i + 1]) for i in range(a, b)]
                            for a, b in zip(cuts[:-1], cuts[1:])])
             np.testing.assert_array_equal(out, want)
+            kept = [JobList(share) for share in shares]       # job words made once, kept
+            for _ in range(2):
+                out[:] = np.nan
+                pool.run_jobs(kept)
+                np.testing.assert_array_equal(out, want)
+            assert all(len(share.words) == 1 for share in kept)   # one thread each
+            first = [next(iter(share.words.values())) for share in kept]
+            pool.run_jobs(kept)
+            assert all(next(iter(s.words.values())) is w for s, w in zip(kept, first))
             if workers > 1:
                 with pytest.raises(ValueError, match="shares of jobs"):
                     pool.run_jobs(shares + shares)
