@@ -12,8 +12,10 @@ u_{k-1} and the bearings y_k, as four named steps:
    zeta*_k (lines 23-24). In the initialisation phase k < N, z_hat_k = z^+_k (line 8);
 3. ``_update_arrival_cost``: "Compute Pi_k" (line 6), the block-diagonal EKF of
    ``core.arrival_cost``. Pi_k is used only as the arrival cost N ticks later, so it is
-   computed at the end of the tick, when the updated l_hat_k that its state correction asks
-   for exists;
+   computed once the updated l_hat_k that its state correction asks for exists, after the
+   landmark subproblems; it does not read the state subproblem's result, so with the C
+   layouts its chunks are laid out at the tick's start and some run on a pool thread during
+   the state subproblem's serial steps (``_arrival_corrections``);
 4. ``_push_window``: the tick's record joins the window (``core.window``).
 
 Landmarks not seen at k are not updated at k (the paper's remark). The estimator sees

@@ -11,16 +11,74 @@ problem. Never uses ground truth.
 """
 from __future__ import annotations
 
+import ctypes
 from typing import Optional
 
 import numpy as np
 
+from .c_compiler import load_once
 
-def initialise_from_bearings(z, bearings, depth, sigma_along, sigma_across):
+SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+
+/* initialise_from_bearings' elementwise operations, in its order (compiled without fused
+   multiply-adds: the same roundings as numpy's). depth / var: n values, or one (step 0). */
+void bcmhe_initialise(int64_t n, double z0, double z1, double c, double s, const double *b,
+                      const double *depth, int64_t depth_step, const double *var,
+                      int64_t var_step, double across2, double *means, double *cov) {
+    for (int64_t i = 0; i < n; i++) {
+        double b0 = b[2 * i], b1 = b[2 * i + 1];
+        double norm = sqrt(b0 * b0 + b1 * b1);
+        double u0 = b0 / norm, u1 = b1 / norm;
+        double a0 = c * u0 - s * u1, a1 = s * u0 + c * u1;
+        double d = depth[i * depth_step], v = var[i * var_step];
+        means[2 * i] = z0 + d * a0;
+        means[2 * i + 1] = z1 + d * a1;
+        double cross = v * (a0 * a1) + across2 * -(a1 * a0);
+        cov[4 * i] = v * (a0 * a0) + across2 * (a1 * a1);
+        cov[4 * i + 1] = cross;
+        cov[4 * i + 2] = cross;
+        cov[4 * i + 3] = v * (a1 * a1) + across2 * (a0 * a0);
+    }
+}
+"""
+
+
+def _bind(lib):
+    f = lib.bcmhe_initialise
+    i64, dbl, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+    f.restype = None
+    f.argtypes = [i64, dbl, dbl, dbl, dbl, ptr, ptr, i64, ptr, i64, dbl, ptr, ptr]
+    return f
+
+
+def _kernel():
+    """The compiled initialisation (one pass, ~1 us for a tick's new landmarks where numpy's
+    ~15 small calls took ~20-50 us), or None without a C compiler."""
+    return load_once("bcmhe_landmark_init", SOURCE, _bind)
+
+
+def initialise_from_bearings(z, bearings, depth, sigma_along, sigma_across,
+                             compiled: bool = False):
     """Landmark means (n,2) and covariances (n,2,2) from pose z (3,) and body bearings (n,2);
-    ``depth`` and ``sigma_along`` are scalars or (n,) arrays."""
+    ``depth`` and ``sigma_along`` are scalars or (n,) arrays. ``compiled``: the same
+    operations in C when a compiler works (the same bits, tested)."""
     b = np.asarray(bearings, float).reshape(-1, 2)
     n = b.shape[0]
+    kernel = _kernel() if compiled else None
+    if kernel is not None:
+        b = np.ascontiguousarray(b)
+        d = np.ascontiguousarray(np.asarray(depth, float).reshape(-1))
+        v = np.ascontiguousarray(np.asarray(sigma_along, float).reshape(-1) ** 2)
+        if d.size not in (1, n) or v.size not in (1, n):
+            raise ValueError(f"depth and sigma_along must be scalars or {n} values")
+        means, cov = np.empty((n, 2)), np.empty((n, 2, 2))
+        if n:
+            kernel(n, float(z[0]), float(z[1]), float(np.cos(z[2])), float(np.sin(z[2])),
+                   b.ctypes.data, d.ctypes.data, int(d.size > 1), v.ctypes.data,
+                   int(v.size > 1), float(sigma_across ** 2), means.ctypes.data, cov.ctypes.data)
+        return means, cov
     # elementwise, in the operations (and so the roundings) of the ray / outer-product form:
     # along = R(theta) b / |b|, across = along rotated by +90 deg,
     # cov = sigma_along^2 along along^T + sigma_across^2 across across^T
@@ -58,15 +116,16 @@ def initialise_landmarks(settings, z, bearings, ranges: Optional[np.ndarray] = N
     (NaN or <= 0: none) when ``landmark_init_range_sigma`` > 0; ranges (n,) or None."""
     s = settings
     n = np.asarray(bearings).reshape(-1, 2).shape[0]
-    depth = np.full(n, float(s.landmark_init_depth))
-    sigma = np.full(n, float(s.landmark_init_sigma_along))
+    depth, sigma = float(s.landmark_init_depth), float(s.landmark_init_sigma_along)
     if ranges is not None and s.landmark_init_range_sigma > 0:
+        depth, sigma = np.full(n, depth), np.full(n, sigma)
         r = np.asarray(ranges, float).reshape(-1)
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(r) & (r > 0)
         depth[ok] = r[ok]
         sigma[ok] = s.landmark_init_range_sigma * r[ok]
-    return initialise_from_bearings(z, bearings, depth, sigma, s.landmark_init_sigma_across)
+    return initialise_from_bearings(z, bearings, depth, sigma, s.landmark_init_sigma_across,
+                                    compiled=s.compile_functions)
 
 
 def ranges_by_id(ids, ranges) -> dict:

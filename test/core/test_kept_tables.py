@@ -134,3 +134,37 @@ def test_kept_arrays_shrink_after_one_huge_tick():
         held = ac._buffers[0].shape[0]
     assert held <= 4 * 512                     # the arrays of one 300-row tick, not 30,000
     ac.close()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_state_subproblem_runs_the_arrival_cost_in_its_serial_gaps(workers):
+    """StateStage.solve(alongside=): with two workers each Gauss-Newton step's serial part
+    lets the pool thread run one chunk of the arrival cost's corrections; the solve and the
+    corrections are those of running them one after the other, bit for bit."""
+    rng = np.random.default_rng(11)
+    args, frames, by_rows, means = _state_problem(rng, [1100] * 11)
+    stage = StateStage(2, np.eye(3) * 1e-5, np.eye(2) * 1e-3, workers=workers)
+    s = EstimatorSettings()
+    ac = ArrivalCost(Models(s.robot, s.dt_odo, s.m), np.eye(2) * 1e-3, np.eye(2) * 0.009,
+                     True, workers)
+    n = 1000
+    rows = rng.permutation(means.shape[0])[:n]
+    covs = np.tile(np.eye(2) * 1e-2, (means.shape[0], 1, 1))
+    z, P_plus = np.array([0.1, 0.2, 0.3]), np.eye(3) * 1e-3
+    l_before = means[rows] + rng.normal(0, 0.01, (n, 2))
+    want_covs = covs.copy()
+    want_P = ac.correct_rows(z, P_plus, rows, l_before, means, want_covs)
+    want_Z = stage.solve(*args, by_rows, means)
+    corrections = ac.prepare_rows(z, P_plus, rows, l_before, means, covs)
+    pending = list(corrections.chunks)
+    assert len(pending) == 2
+    got_Z = stage.solve(*args, by_rows, means, None, pending)
+    taken = len(corrections.chunks) - len(pending)
+    assert taken == (2 if workers == 2 else 0)        # one chunk per Gauss-Newton step
+    if taken:
+        assert np.array_equal(covs[rows], want_covs[rows])     # ran, before the rest
+    corrections.run(taken)
+    assert np.array_equal(got_Z[0], want_Z[0]) and got_Z[1] == want_Z[1]
+    assert np.array_equal(covs, want_covs) and np.array_equal(corrections.result(), want_P)
+    stage.close()
+    ac.close()

@@ -165,3 +165,41 @@ def test_robust_priors_down_weight_only_conditionals_far_from_the_warm_start():
     np.testing.assert_allclose(info[2], np.diag([90.0, 0.25 * 25.0]), rtol=1e-9)
     assert est.priors_gated == 2
     est.close()
+
+
+def _ray_outer_product(z, bearings, depth, sigma_along, sigma_across):
+    """The initialisation written as its formula: along = R(theta) b / |b|, across = along
+    turned by +90 deg, cov = sigma_along^2 along along^T + sigma_across^2 across across^T."""
+    b = np.asarray(bearings, float).reshape(-1, 2)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    c, s = np.cos(z[2]), np.sin(z[2])
+    along = np.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1]], axis=1)
+    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
+    depth = np.broadcast_to(np.asarray(depth, float), (b.shape[0],))[:, None]
+    var_along = np.broadcast_to(np.asarray(sigma_along, float) ** 2, (b.shape[0],))
+    means = np.asarray(z[:2], float) + depth * along
+    cov = var_along[:, None, None] * np.einsum("ni,nj->nij", along, along) \
+        + (sigma_across ** 2) * np.einsum("ni,nj->nij", across, across)
+    return means, cov
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_the_initialisation_is_its_formula_bit_for_bit(compiled):
+    """numpy's elementwise form and its C twin against the ray / outer-product formula on
+    3,000 random cases (bearings from 1e-5 to 1e5 long, scalar and per-landmark depth and
+    std-dev): the same means and covariances, zeros' signs included."""
+    from bcmhe_ros.core.landmark_init import _kernel, initialise_from_bearings
+    assert not compiled or _kernel() is not None
+    rng = np.random.default_rng(0)
+    bad = 0
+    for t in range(3000):
+        n = int(rng.integers(0, 40))
+        b = rng.standard_normal((n, 2)) * 10.0 ** rng.uniform(-5, 5, (n, 1))
+        z = rng.standard_normal(3) * [10, 10, 4]
+        d = rng.uniform(0.1, 5, n) if t % 2 else 1.3
+        sa = rng.uniform(0.01, 3, n) if t % 3 else 0.7
+        want = _ray_outer_product(z, b, d, sa, 0.05)
+        got = initialise_from_bearings(z, b, d, sa, 0.05, compiled=compiled)
+        bad += not all(np.array_equal(x, y) and np.array_equal(np.signbit(x), np.signbit(y))
+                       for x, y in zip(want, got))
+    assert bad == 0

@@ -235,3 +235,37 @@ def test_an_interrupted_wait_does_not_let_the_next_task_overwrite_a_running_one(
         assert t.results() == [(True, 1)]
     finally:
         pool.close()
+
+
+def test_start_jobs_runs_a_share_while_the_caller_works_and_reports_its_failure():
+    import numpy as np
+
+    from bcmhe_ros.core import layout_kernels
+    kn = layout_kernels.kernels()
+    head = np.zeros(4, np.int64)                       # no frames: any chunk is outside them
+    par = np.array([0, 0, 4], np.int64)
+    L, Y, A = np.zeros((4, 2)), np.zeros((4, 2)), np.zeros(4)
+    ins = np.array([[head.ctypes.data, par.ctypes.data]], np.int64)
+    outs = np.array([[L.ctypes.data, Y.ctypes.data, A.ctypes.data]], np.int64)
+    bad = JobList([(kn.state_rows, ins, outs)])
+    assert WorkerPool(1, "test_async").start_jobs(bad) is False   # no pool thread: nothing
+    pool = WorkerPool(2, "test_async")
+    try:
+        assert pool.start_jobs(bad)
+        with pytest.raises(RuntimeError, match=r"code 2\)"):
+            pool.finish_jobs()
+        pool.finish_jobs()                                 # nothing pending any more
+        assert pool.start_jobs(bad)
+        with pytest.raises(RuntimeError, match=r"code 2\)"):
+            pool.run_jobs([[], []])                        # finishes the pending share first
+        frames = np.zeros((1, 3), np.int64)               # one frame of 2 rows (map row 0)
+        keep = (np.zeros(2, np.int64), np.full((2, 2), 7.0), np.ones((1, 2)))
+        frames[0] = (2, keep[0].ctypes.data, keep[1].ctypes.data)
+        head[:] = (frames.ctypes.data, 1, keep[2].ctypes.data, 1)
+        assert pool.start_jobs(JobList([(kn.state_rows, ins, outs)]))
+        pool.finish_jobs()
+        np.testing.assert_array_equal(Y, [[7, 7], [7, 7], [0, 0], [0, 0]])  # ran, padded
+        np.testing.assert_array_equal(L, [[1, 1], [1, 1], [0, 0], [0, 0]])
+        np.testing.assert_array_equal(A, [1, 1, 0, 0])
+    finally:
+        pool.close()
