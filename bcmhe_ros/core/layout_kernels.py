@@ -293,12 +293,6 @@ class LandmarkSources:
         self.head[0] = rows.ctypes.data
         return self.head
 
-    def params(self, first: int, count: int, padded: int, W: int) -> np.ndarray:
-        """par of one share (layout in the C: FIRST ... WINDOW)."""
-        if W < self.n_frames:
-            raise ValueError(f"{self.n_frames} window frames for a window of {W}")
-        return np.array([first, count, padded, W], dtype=np.int64)
-
 
 class Kernel:
     """A C kernel with CasADi's calling convention, run like a compiled CasADi function by

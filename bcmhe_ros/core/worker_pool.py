@@ -277,8 +277,8 @@ class WorkerPool:
         """Post one share of jobs (as for ``run_jobs``) to the first pool thread and return at
         once, so it runs while this thread does other work (a stage's serial step): True, or
         False (nothing posted) without a spinning pool thread. ``finish_jobs`` waits for it
-        and raises its error; ``run`` and ``run_jobs`` finish it first. The jobs' arrays must
-        stay alive and unread-by-anyone-writing until then."""
+        and raises its error; ``run`` and ``run_jobs`` finish it first. Until then the jobs'
+        arrays must stay alive and nothing else may write what they read or write."""
         self._alive()
         if not self._threads:
             return False
