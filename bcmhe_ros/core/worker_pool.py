@@ -21,6 +21,7 @@ worker count (docs/design.md S12).
 """
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -37,6 +38,12 @@ once)."""
 WAIT_SLICE = 0.01
 """The caller's wait for a pool thread re-enters its spin every this many seconds."""
 
+
+_SLOTS = itertools.count()
+"""Each pool thread of the process gets its own slot: the key of its work arrays in the
+functions and kernels it runs (``job``), which the stages' functions share within a pool and
+the layout kernels across every pool, so two estimators stepping at once in two threads never
+share a work array."""
 
 KEPT_MIN_ROWS = 4096
 """Chunk arrays a stage keeps between ticks are re-made smaller when a tick needs less than
@@ -173,7 +180,7 @@ class WorkerPool:
         if self.workers > 1:
             lib = gf.library()
             if lib is not None:
-                self._threads = [_PoolThread(f"{self._name}_{i}", lib, i)
+                self._threads = [_PoolThread(f"{self._name}_{i}", lib, next(_SLOTS))
                                  for i in range(self.workers - 1)]
             else:
                 self._pool = ThreadPoolExecutor(max_workers=self.workers - 1,

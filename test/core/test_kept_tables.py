@@ -168,3 +168,28 @@ def test_the_state_subproblem_runs_the_arrival_cost_in_its_serial_gaps(workers):
     assert np.array_equal(covs, want_covs) and np.array_equal(corrections.result(), want_P)
     stage.close()
     ac.close()
+
+
+def test_two_estimators_stepping_at_once_in_two_threads_give_their_own_estimates():
+    """Two Algorithm 1 estimators with two workers each, run side by side in two threads on
+    a dense map: each gets exactly the estimates of a run alone (their pool threads never
+    share a work array of the layout kernels, which are one per process)."""
+    import threading
+    cfg, ticks = benchmark.dense_ticks(300, 1.5)
+    settings = settings_for_scenario(cfg, "paper", workers=2, max_frame_points=10 ** 6,
+                                     horizon=10)
+    alone = _estimates(settings, ticks)
+    out = [None, None]
+
+    def run(i):
+        out[i] = _estimates(settings, ticks)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for got in out:
+        assert got is not None and len(got) == len(alone)
+        for a, b in zip(got, alone):
+            assert all(np.array_equal(x, y) for x, y in zip(a, b))
