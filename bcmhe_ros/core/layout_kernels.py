@@ -11,7 +11,11 @@ the map: the layout runs in parallel like the solves.
 
 A kernel has CasADi's calling convention (``int f(const double **arg, double **res, void *iw,
 double *w, int mem)``), so ``WorkerPool.run_jobs`` runs it like a compiled chunk; its
-arguments are addresses of int64 and double arrays (layouts in the C below). The values are
+arguments are addresses of int64 and double arrays (layouts in the C below). What changes
+from tick to tick (the seen rows, the window's frames as a frame table of ``frame_row``s, the
+window-start snapshot, the map's arrays) is read through a small head array, so the stages'
+address tables stay the same from tick to tick and are kept (``LandmarkStage.solve_rows``,
+``StateStage``). The values are
 those of the numpy layout in ``core.algorithm`` / ``core.landmark_subproblem``, bit for bit
 (the 2x2 inverse is ``batched.inv2_lu``'s, with no fused multiply-add): tested, and the
 estimates are unchanged. Without a C compiler :func:`kernels` returns None and the numpy
