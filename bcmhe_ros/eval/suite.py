@@ -1,13 +1,16 @@
 """The hard scenario suite: our estimator against GTSAM and dead reckoning, over many seeds.
 
-    python -m bcmhe_ros.eval.peers --suite [--scenarios NAME ...] [--seeds 4] [--methods ...]
-           [--profiles ...] [--duration S] [--jobs N] [--cov-every 5] [--out runs/suite]
+    python -m bcmhe_ros.eval.peers --suite [--scenarios NAME ...] [--seeds 4] [--first-seed 0]
+           [--methods ...] [--profiles ...] [--duration S] [--jobs N] [--cov-every 5]
+           [--out runs/suite]
     (the same as python -m bcmhe_ros.eval.suite ...)
 
 Scenarios (``--scenarios``, default ``suite``): the suite's ``config/suite/<name>.yaml``
 (circle3, corridor_straight, corridor_snake, sparse, dense, double_noise; ``suite`` = all six)
 and the paper's ``config/<name>.yaml`` (circle, straight, snake; ``paper`` = the three). Each
-layout is fixed by its ``landmarks.seed``; seed i (0..n-1) draws the measurement noise.
+layout is fixed by its ``landmarks.seed``; seed i draws the measurement noise. The seeds are
+``--first-seed`` .. ``--first-seed + --seeds - 1`` (default 0..3): a run of seed i is the same
+whichever study it is part of, so a study can be extended without rerunning it.
 
 Methods (``--methods``, default all), on exactly the same measurements of each (scenario, seed):
 
@@ -33,7 +36,9 @@ on. The numbers do not depend on ``--jobs`` (only the timings do). Under ``--out
 * ``summary.json`` and ``summary.md`` — per scenario x method: position RMSE mean / median /
   worst over seeds, heading RMSE mean, landmark error mean, NEES, timings, failures; per
   scenario the ratios of our default profile's mean position RMSE to inertial dead reckoning's,
-  iSAM2's and iSAM2+wheels'.
+  iSAM2's and iSAM2+wheels'; and, when ``dr_inertial`` ran, every method paired with it seed
+  by seed (``vs_dr``: the seeds where its position RMSE is above dead reckoning's, the worst
+  ratio and its seed).
 
 Files are written under temporary names and renamed at the end (``runs.jsonl.partial`` grows
 as runs finish). Bad arguments print one line and exit with status 2. This module never
@@ -472,6 +477,7 @@ def summarize(records, scenarios, methods, ours: Optional[str]) -> dict:
                 "total_s_mean": mean("total_s"),
             }
         out["methods"][s] = rows
+        _pair_with_dead_reckoning(records, s, rows)
 
         def ratio(other):
             a, b = rows.get(ours, {}), rows.get(other, {})
@@ -485,6 +491,30 @@ def summarize(records, scenarios, methods, ours: Optional[str]) -> dict:
     return out
 
 
+def _pair_with_dead_reckoning(records, scenario, rows):
+    """Per method, its position RMSE over inertial dead reckoning's on the same seed (the
+    per-seed bar "never above dead reckoning"): ``vs_dr`` {paired, above (seeds), worst ratio,
+    worst seed}; only where both runs of a seed succeeded."""
+    def ok(m):
+        return {r["seed"]: r["pos_rmse_m"] for r in records
+                if r["scenario"] == scenario and r["method"] == m and r["ok"]
+                and r.get("pos_rmse_m") is not None}
+    dr = ok("dr_inertial")
+    if not dr:
+        return
+    for m, row in rows.items():
+        if m == "dr_inertial":
+            continue
+        mine = ok(m)
+        ratios = {seed: mine[seed] / dr[seed] for seed in sorted(mine)
+                  if seed in dr and dr[seed] > 0}
+        if not ratios:
+            continue
+        worst = max(ratios, key=ratios.get)
+        row["vs_dr"] = {"paired": len(ratios), "above": [s for s, v in ratios.items() if v > 1.0],
+                        "worst_ratio": ratios[worst], "worst_seed": worst}
+
+
 def _f(v, fmt="{:.4f}"):
     return "-" if v is None else fmt.format(v)
 
@@ -494,7 +524,9 @@ def _nees(v):
 
 
 def format_markdown(summary: dict, config: dict) -> str:
-    lines = [f"# Scenario suite: {config['seeds']} seeds (0..{config['seeds'] - 1})", "",
+    first = config.get("first_seed", 0)
+    lines = [f"# Scenario suite: {config['seeds']} seeds ({first}..{first + config['seeds'] - 1})",
+             "",
              f"Command: `{config['command']}`", "",
              "Position / heading RMSE over all ticks (heading wrapped), no alignment; landmark "
              "error = mean over the landmarks mapped at the end; statistics over seeds (failed "
@@ -530,6 +562,17 @@ def format_markdown(summary: dict, config: dict) -> str:
         for s, r in summary["ratios"].items():
             lines.append(f"| {s} | {_f(r['vs_dr_inertial'], '{:.2f}')} | "
                          f"{_f(r['vs_isam2'], '{:.2f}')} | {_f(r['vs_isam2_wheels'], '{:.2f}')} |")
+    paired = [(s, m, r["vs_dr"]) for s, rows in summary["methods"].items()
+              for m, r in rows.items() if r.get("vs_dr")]
+    if paired:
+        lines += ["", "Paired by seed with inertial dead reckoning (position RMSE):", "",
+                  "| scenario | method | seeds above DR / paired | worst ratio (seed) |",
+                  "|---|---|---|---|"]
+        for s, m, v in paired:
+            above = ", ".join(str(x) for x in v["above"])
+            lines.append(f"| {s} | {label(m)} | {len(v['above'])} / {v['paired']}"
+                         f"{f' ({above})' if above else ''} | "
+                         f"{v['worst_ratio']:.2f} ({v['worst_seed']}) |")
     failed = [(s, m, f) for s, rows in summary["methods"].items() for m, r in rows.items()
               for f in r["failed"]]
     if failed:
@@ -551,7 +594,10 @@ def _parser(prog: str) -> _Parser:
     p.add_argument("--scenarios", nargs="+", default=["suite"], metavar="NAME",
                    help="suite or paper scenario names, 'suite', 'paper', or YAML paths "
                         "(default: suite)")
-    p.add_argument("--seeds", type=int, default=4, help="seeds 0..n-1 (default 4)")
+    p.add_argument("--seeds", type=int, default=4,
+                   help="number of seeds: first..first+n-1 (default 4)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first seed (default 0), to extend a study without rerunning it")
     p.add_argument("--methods", nargs="+", default=list(METHOD_NAMES), metavar="METHOD",
                    help=f"of {', '.join(METHOD_NAMES)} (default: all)")
     p.add_argument("--profiles", nargs="+", default=None, metavar="PROFILE",
@@ -625,6 +671,8 @@ def main(argv=None, prog: str = "suite") -> int:
     args = parser.parse_args(argv)
     if args.seeds <= 0:
         parser.error(f"--seeds must be > 0, got {args.seeds}")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.jobs <= 0:
         parser.error(f"--jobs must be > 0, got {args.jobs}")
     if args.cov_every < 0:
@@ -661,15 +709,16 @@ def main(argv=None, prog: str = "suite") -> int:
     except OSError as e:
         parser.error(f"--out {str(out)!r} is not a writable directory: {e.strerror or e}")
 
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     jobs = [Job(name, str(paths[name]), overrides, seed, m, args.cov_every,
                 series=args.trajectories, sample=args.trajectories,
                 settings=changes if m.startswith("bcmhe:") else ())
-            for name in names for seed in range(args.seeds) for m in methods]
+            for name in names for seed in seeds for m in methods]
     size = {n: load_scenario(paths[n], dict(overrides)) for n in names}
     cost = {n: c.n_ticks * (1 + c.landmarks.count / 50) for n, c in size.items()}
     order = sorted(jobs, key=lambda j: -cost[j.scenario] * _COST[j.method.split(":")[0]])
     rank = {(n, s, m): i for i, (n, s, m) in enumerate(
-        (n, s, m) for n in names for s in range(args.seeds) for m in methods)}
+        (n, s, m) for n in names for s in seeds for m in methods)}
 
     partial = out / "runs.jsonl.partial"
     records = []
@@ -689,7 +738,8 @@ def main(argv=None, prog: str = "suite") -> int:
     records.sort(key=lambda r: rank[(r["scenario"], r["seed"], r["method"])])
     ours = default_profile() if default_profile() in profiles else profiles[0]
     ours = f"bcmhe:{ours}" if "bcmhe" in args.methods else None
-    config = {"scenarios": names, "seeds": args.seeds, "methods": methods,
+    config = {"scenarios": names, "seeds": args.seeds, "first_seed": args.first_seed,
+              "methods": methods,
               "profiles": profiles, "duration": args.duration, "cov_every": args.cov_every,
               "settings": dict(changes),
               "command": " ".join(["python -m bcmhe_ros.eval.peers --suite"] + argv)}

@@ -145,6 +145,7 @@ def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path, monkeypatch, 
     (["--seeds", "two"], "--seeds"),
     (["--duration", "-1"], "duration"),
     (["--jobs", "0"], "--jobs"),
+    (["--first-seed", "-1"], "--first-seed"),
     (["--set", "nope=1"], "nope"),
     (["--set", "inflation_landmarks=abc"], "inflation_landmarks"),
     (["--set", "arrival_frame=sideways"], "arrival_frame"),
@@ -157,6 +158,31 @@ def test_bad_input_exits_2_with_one_line(argv, names, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and names in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_first_seed_extends_a_study_and_pairs_with_dead_reckoning(tmp_path, capsys):
+    """--first-seed runs seeds first..first+n-1, the same runs as those seeds of a study from 0;
+    the summary pairs each method with inertial dead reckoning seed by seed."""
+    argv = ["--scenarios", "corridor_snake", "--duration", "3", "--methods", "dr_inertial",
+            "bcmhe", "--profiles", "anchored", "--jobs", "1"]
+    assert suite.main(argv + ["--seeds", "3", "--out", str(tmp_path / "all")]) == 0
+    assert suite.main(argv + ["--seeds", "2", "--first-seed", "1",
+                              "--out", str(tmp_path / "late")]) == 0
+    runs_all, _ = read(tmp_path / "all")
+    runs_late, summary = read(tmp_path / "late")
+    assert [r["seed"] for r in runs_late] == [1, 1, 2, 2]
+    assert numbers(runs_late) == numbers(runs_all[2:])
+    ours = {r["seed"]: r["pos_rmse_m"] for r in runs_late if r["method"] == "bcmhe:anchored"}
+    dr = {r["seed"]: r["pos_rmse_m"] for r in runs_late if r["method"] == "dr_inertial"}
+    v = summary["methods"]["corridor_snake"]["bcmhe:anchored"]["vs_dr"]
+    assert v["paired"] == 2 and v["above"] == [s for s in (1, 2) if ours[s] > dr[s]]
+    assert v["worst_ratio"] == max(ours[s] / dr[s] for s in (1, 2))
+    assert ours[v["worst_seed"]] / dr[v["worst_seed"]] == v["worst_ratio"]
+    assert "vs_dr" not in summary["methods"]["corridor_snake"]["dr_inertial"]
+    assert summary["config"]["first_seed"] == 1
+    md = (tmp_path / "late" / "summary.md").read_text()
+    assert md.startswith("# Scenario suite: 2 seeds (1..2)")
+    assert f"| corridor_snake | {suite.label('bcmhe:anchored')} | {len(v['above'])} / 2" in md
 
 
 def test_unwritable_out_exits_2_with_one_line(tmp_path, capsys):

@@ -8,8 +8,10 @@ two of the sparse map, one of the snake corridor. Margins from the 10-seed study
 these runs our position RMSE is 0.13-0.45x inertial dead reckoning's and heading 0.05-0.16x
 (worst seed of these scenarios over 10 seeds: 0.80x, corridor_snake seed 6), so 0.6x catches
 a regression of the method on these seeds; their per-quarter pose NEES lay between 1.3 and 4.5,
-the bar is [1, 6]. What the default does NOT meet (the straight corridor's per-seed
-dead-reckoning bar, the dense map's late NEES) is listed in the README and not asserted here.
+the bar is [1, 6]. Not asserted here: the per-seed dead-reckoning bar, which the default misses
+on 2 of 30 seeds of each corridor (README); and the dense map's NEES, in [1, 6] only on average
+over its 10 seeds (on seeds 0-1 its late quarters are near 10, and a dense run is the costliest
+of the suite).
 """
 import functools
 
