@@ -2,16 +2,17 @@
 measurements: the bars of the accuracy work that it meets, on fewer seeds than the study.
 
 The full study with GTSAM is the benchmark command (README, "Results on the hard suite"):
-``python -m bcmhe_ros.eval.peers --suite --seeds 10``. Here: the scenarios where the default
-meets every bar: two seeds of the multi-loop circle (where re-entered landmarks matter most),
-two of the sparse map, one of the snake corridor. Margins from the 10-seed study (README): on
-these runs our position RMSE is 0.13-0.45x inertial dead reckoning's and heading 0.05-0.16x
-(worst seed of these scenarios over 10 seeds: 0.80x, corridor_snake seed 6), so 0.6x catches
-a regression of the method on these seeds; their per-quarter pose NEES lay between 1.3 and 4.5,
-the bar is [1, 6]. Not asserted here: the per-seed dead-reckoning bar, which the default misses
-on 2 of 30 seeds of each corridor (README); and the dense map's NEES, in [1, 6] only on average
-over its 10 seeds (on seeds 0-1 its late quarters are near 10, and a dense run is the costliest
-of the suite).
+``python -m bcmhe_ros.eval.peers --suite --seeds 10``. Here, on fewer seeds: two of the
+multi-loop circle (where re-entered landmarks matter most), two of the sparse map, one of each
+corridor and one of double noise. On these runs our position RMSE is 0.12-0.40x inertial dead
+reckoning's and heading 0.04-0.16x, so 0.6x catches a regression of the method on these
+seeds (it is not the per-seed bar, which the default misses on 4 of 180 seeds, README); the
+per-quarter pose NEES, averaged over a scenario's seeds here, lies between 1.17 and 4.82, the
+bar is [1, 6]. Final map error: 0.05 m,
+0.10 m on the straight corridor (2x iSAM2's mean there, 0.050 m on seeds 0-3; ours on seed
+0 is 0.048 m). Not asserted here: the dense map's NEES, in [1, 6] only on average over many
+seeds (on seed 0 its late quarters are near 18, on seed 1 below 3), and a dense run is the
+costliest of the suite.
 """
 import functools
 
@@ -21,7 +22,9 @@ import pytest
 from bcmhe_ros.core.settings import DEFAULT_PROFILE
 from bcmhe_ros.eval import suite
 
-RUNS = {"circle3": (0, 1), "sparse": (0, 1), "corridor_snake": (0,)}
+RUNS = {"circle3": (0, 1), "sparse": (0, 1), "corridor_snake": (0,), "corridor_straight": (0,),
+        "double_noise": (0,)}
+MAP_ERROR = {"corridor_straight": 0.10}                 # [m]; 0.05 elsewhere
 
 
 @functools.lru_cache(maxsize=None)
@@ -42,7 +45,8 @@ def test_default_beats_inertial_dead_reckoning_by_far(scenario, seed):
     assert r["pos_rmse_m"] < 0.6 * dr["pos_rmse_m"], (r["pos_rmse_m"], dr["pos_rmse_m"])
     assert r["heading_rmse_rad"] < 0.6 * dr["heading_rmse_rad"], \
         (r["heading_rmse_rad"], dr["heading_rmse_rad"])
-    assert r["n_landmarks"] == len(suite_landmarks(scenario)) and r["landmark_err_m"] < 0.05
+    assert r["n_landmarks"] == len(suite_landmarks(scenario))
+    assert r["landmark_err_m"] < MAP_ERROR.get(scenario, 0.05), r["landmark_err_m"]
 
 
 def suite_landmarks(scenario):
