@@ -27,9 +27,9 @@ bcmhe_estimator:
     # -- anchored ---------------------------------------------------------------------------
     window_iterations: 2               # Gauss-Newton iterations of the window problem per tick (anchored, batch)
     window_tolerance: 0.001            # stop the iterations once a step's predicted cost decrease is below this (anchored)
-    reentry_inflation: 1.0             # >= 1, on the conditional of a landmark seen again after leaving the window
+    reentry_inflation: 3.0             # >= 1, on top of conditional_inflation, on the conditional of a landmark seen again after leaving the window
     bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
-    conditional_inflation: 2.0         # >= 1, on each landmark's conditional given the newest pose (README)
+    conditional_inflation: 1.5         # >= 1, on each landmark's conditional given the newest pose (README)
     arrival_frame: "anchor"            # 'anchor' (conditionals move with their anchor pose) | 'map' (linear, earlier rounds)
     prior_gate: 25.0                   # robust arrival cost: chi-square above which a conditional is down-weighted; 0.0 = off
     inflation_landmarks: 40.0          # above this many window landmarks beta grows by sqrt(L / 40); 0.0 = fixed beta

@@ -104,9 +104,10 @@ class EstimatorSettings:
               "decrease (chi-square units: 1 = one standard deviation squared) is below this; "
               "0 = always run window_iterations.", low=0.0, strict=False)
     reentry_inflation: float = setting(
-        1.0, "anchored: factor >= 1 on the conditional covariance a landmark seen again after "
-             "leaving the window re-enters with (its correlations with the rest of the old map "
-             "are not kept).", low=1.0, strict=False)
+        3.0, "anchored: factor >= 1 on the conditional covariance a landmark seen again after "
+             "leaving the window re-enters with, on top of conditional_inflation (its "
+             "correlations with the rest of the old map are not kept; README).", low=1.0,
+        strict=False)
     bearing_gate: float = setting(
         0.0, "anchored: Mahalanobis gate on the bearings of known landmarks: a bearing whose "
              "squared innovation distance (2 dof; innovation covariance from the predicted pose, "
@@ -114,7 +115,7 @@ class EstimatorSettings:
              "no gate. Real data with misread markers: ~25 (p = 4e-6 for a good bearing).",
         low=0.0, strict=False)
     conditional_inflation: float = setting(
-        2.0, "anchored: factor >= 1 on each landmark's covariance conditional on the newest "
+        1.5, "anchored: factor >= 1 on each landmark's covariance conditional on the newest "
              "pose, for the correlations the star-shaped arrival cost drops (README).",
         low=1.0, strict=False)
     arrival_frame: str = setting(
@@ -323,7 +324,8 @@ class EstimatorSettings:
 _PAPER = {"method": "bcd", "horizon": 10, "motion_links": "inertial"}
 PROFILES = {
     "anchored": {},
-    "anchored_inertial": {"motion_links": "inertial"},
+    "anchored_inertial": {"motion_links": "inertial", "conditional_inflation": 2.0,
+                          "reentry_inflation": 1.0},
     "paper": dict(_PAPER),
     "consistent": {**_PAPER, "state_bearing_weight": "landmark_inflated",
                    "arrival_state_correction": False, "bcd_sweeps": 3,
@@ -332,7 +334,9 @@ PROFILES = {
               "window_iterations": 3},
 }
 """Named setting sets. 'anchored' is the default (the field defaults). 'anchored_inertial' is
-the same estimator without the wheel-odometry links (the information of the paper's MHE).
+the same estimator without the wheel-odometry links (the information of the paper's MHE),
+with the default's previous inflation pair, 2 / 1 (README, method item 8: without the wheel
+links the default's 1.5 / 3 was 5-10 % worse on five of the six suite scenarios).
 'paper' is the paper's Algorithm 1 and equations as written. 'consistent' is 'paper' with
 bearings in (P_k,z) weighted by the landmark uncertainty, only landmarks tracked for 2 s in
 (P_k,z), no EKF state correction and 3 sweeps per tick (README: why). 'batch' is the

@@ -125,9 +125,9 @@ def test_loading_scale_is_the_largest_gamma_that_keeps_the_prior():
 
 def test_a_landmark_driven_straight_at_keeps_its_initial_depth_uncertainty():
     """No parallax: the bearings say nothing about the depth, so its std-dev must neither
-    collapse nor grow. Without the floor, conditional_inflation halved the depth information
-    every N ticks: 2 m became 2048 m after 400 ticks; with the floor on C alone the loadings
-    B still grew it to 18 m by tick 600 (both measured before the fix)."""
+    collapse nor grow. Without the floor, conditional_inflation (2 then) halved the depth
+    information every N ticks: 2 m became 2048 m after 400 ticks; with the floor on C alone
+    the loadings B still grew it to 18 m by tick 600 (both measured before the fix)."""
     s = profile("anchored", motion_links="wheels", initial_pose=(0.0, 0.0, 0.0),
                 landmark_init_depth=20.0, landmark_init_sigma_along=2.0)
     est = AnchoredMhe(s)

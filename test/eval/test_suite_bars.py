@@ -4,14 +4,14 @@ measurements: the bars of the accuracy work that it meets, on fewer seeds than t
 The full study with GTSAM is the benchmark command (README, "Results on the hard suite"):
 ``python -m bcmhe_ros.eval.peers --suite --seeds 10``. Here, on fewer seeds: two of the
 multi-loop circle (where re-entered landmarks matter most), two of the sparse map, one of each
-corridor and one of double noise. On these runs our position RMSE is 0.12-0.40x inertial dead
-reckoning's and heading 0.04-0.16x, so 0.6x catches a regression of the method on these
-seeds (it is not the per-seed bar, which the default misses on 4 of 180 seeds, README); the
-per-quarter pose NEES, averaged over a scenario's seeds here, lies between 1.17 and 4.82, the
+corridor and one of double noise. On these runs our position RMSE is 0.11-0.39x inertial dead
+reckoning's and heading 0.04-0.15x, so 0.6x catches a regression of the method on these
+seeds (it is not the per-seed bar, which the default misses on 3 of 180 seeds, README); the
+per-quarter pose NEES, averaged over a scenario's seeds here, lies between 1.09 and 4.71, the
 bar is [1, 6]. Final map error: 0.05 m,
 0.10 m on the straight corridor (2x iSAM2's mean there, 0.050 m on seeds 0-3; ours on seed
-0 is 0.048 m). Not asserted here: the dense map's NEES, in [1, 6] only on average over many
-seeds (on seed 0 its late quarters are near 18, on seed 1 below 3), and a dense run is the
+0 is 0.038 m). Not asserted here: the dense map's NEES, in [1, 6] only on average over many
+seeds (on seed 0 its late quarters are near 20, on seed 1 below 3), and a dense run is the
 costliest of the suite.
 """
 import functools
