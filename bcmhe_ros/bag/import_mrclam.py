@@ -195,13 +195,20 @@ class MrclamRun:
     subject_of_barcode: dict    # barcode -> subject
 
 
-def load_run(directory: str, robot: int) -> MrclamRun:
-    """Read the five files of ``robot`` (1-5) in ``directory`` (each ``X.dat`` or
-    ``X.dat.gz``)."""
+def robot_files(directory: str, robot: int) -> list:
+    """The paths of the five files of ``robot`` in ``directory``: its odometry, measurement
+    and ground-truth files, then Landmark_Groundtruth and Barcodes (each ``X.dat`` or
+    ``X.dat.gz``); MrclamFormatError naming the first one missing."""
+    if not os.path.isdir(directory):
+        raise MrclamFormatError(f'{directory}: no such directory')
     names = [f'Robot{robot}_{kind}.dat' for kind in ('Odometry', 'Measurement', 'Groundtruth')]
-    odo_path, meas_path, gt_path, marks_path, codes_path = (          # all found, then read
-        data_file(directory, name) for name in (*names, 'Landmark_Groundtruth.dat',
-                                                'Barcodes.dat'))
+    return [data_file(directory, name)
+            for name in (*names, 'Landmark_Groundtruth.dat', 'Barcodes.dat')]
+
+
+def load_run(directory: str, robot: int) -> MrclamRun:
+    """Read the five files of ``robot`` (1-5) in ``directory`` (`robot_files`)."""
+    odo_path, meas_path, gt_path, marks_path, codes_path = robot_files(directory, robot)
     odo = read_table(odo_path, 3)
     meas = read_table(meas_path, 4)
     gt = read_table(gt_path, 4)
@@ -417,6 +424,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         f'{COMMAND_DELAY}: measured on Dataset 6 against the ground truth, '
                         'eval.mrclam calibrate; 0 = as logged)')
     args = parser.parse_args(argv)
+    try:
+        robot_files(args.directory, args.robot)
+    except MrclamFormatError as e:                  # a user error: exit 2, like the executables
+        print(f'import_mrclam: {e}', file=sys.stderr)
+        return 2
     try:
         report = import_mrclam(args.directory, args.robot, args.output, args.dt_odo,
                                args.dt_vis, args.max_hold, args.max_range,

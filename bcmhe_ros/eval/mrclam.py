@@ -48,20 +48,21 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 from typing import Optional, Sequence
 
 import numpy as np
 
 from ..bag import run_bag
 from ..bag.evaluate import evaluate_bag, final_landmarks
-from ..bag.import_mrclam import format_report, import_mrclam
-from ..bag.mcap_io import read_messages
+from ..bag.import_mrclam import MrclamFormatError, format_report, import_mrclam, robot_files
+from ..bag.mcap_io import BagError, check_input_bag, read_messages
 from ..core.angles import wrap_angle
 from ..core.models import Models
 from ..core.settings import EstimatorSettings
 from ..ros import conversions as conv
 from ..ros import topics
-from ..ros.parameters import build_settings, ros_literal
+from ..ros.parameters import ParameterError, build_settings, ros_literal
 
 OUTLIER_SIGMAS = 6.0
 ISAM2_COV_EVERY = 10
@@ -397,6 +398,13 @@ def format_table(rows: list) -> str:
     return '\n'.join(lines)
 
 
+def _check_out(out: str) -> None:
+    """Create ``out`` if needed and check that a file can be written in it (OSError if not)."""
+    os.makedirs(out, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=out, prefix='.write-test-'):
+        pass
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog='mrclam', description=__doc__.split('\n\n')[0])
     sub = parser.add_subparsers(dest='command', required=True)
@@ -419,6 +427,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                      help='import_mrclam --command-delay: a command logged at t acts from t + S '
                           '(default: the importer\'s)')
     args = parser.parse_args(argv)
+    try:                                  # plain user errors: one line, exit 2, before any work
+        if args.command == 'calibrate':
+            check_input_bag(args.bag)
+        else:
+            for robot in args.robots:
+                robot_files(args.directory, robot)
+            build_settings(args.params_file, None, args.param)
+            _check_out(args.out)
+    except (BagError, MrclamFormatError, ParameterError) as e:
+        parser.exit(2, f'mrclam {args.command}: {e}\n')
+    except OSError as e:
+        parser.exit(2, f'mrclam {args.command}: --out {args.out}: not a writable directory: '
+                       f'{e.strerror or e}\n')
     if args.command == 'calibrate':
         recorded = run_bag.recorded_settings(args.bag)
         settings, _node, _u = build_settings(
@@ -441,7 +462,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 print(f'# the commands act {fit["command_delay"]:+.2f} s after the bag says: '
                       f're-import with that much more --command-delay')
         return 0
-    os.makedirs(args.out, exist_ok=True)
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
                       args.duration, args.isam2, args.calibrate_each, args.command_delay)
             for r in args.robots]

@@ -191,6 +191,11 @@ def main(argv=None):
                         help="instead: the scenario-suite study (python -m bcmhe_ros.eval.suite "
                              "--help for its options)")
     args = parser.parse_args(argv)
+    for scenario in args.scenario:
+        try:
+            load_scenario(scenario)
+        except (OSError, ValueError) as e:
+            parser.exit(2, f"peers: --scenario {scenario}: {' '.join(str(e).split())}\n")
     if args.scaling:
         print("| landmarks J | seen per tick | in the map at the end | BCD-MHE 1 worker [ms] | "
               "BCD-MHE 2 workers [ms] | joint EKF-SLAM [ms] |")
