@@ -50,6 +50,8 @@ bcmhe_estimator:
     bearing_norm_max: 1.5              # ... and longer than this (> bearing_norm_min); a bearing is ~unit
     time_jump: 10.0                    # [s] forward jump held as suspect: glitch dropped or restart (0.0 = off)
     reset_on_backward_jump: false      # a backward jump beyond time_jump restarts instead of being rejected
+    max_speed: 20.0                    # [m/s] faster wheel rims / inertial increments are rejected as implausible (0.0 = off)
+    max_turn_rate: 60.0                # [rad/s] ... and faster turning, by the wheels or the increments (0.0 = off)
     max_frame_points: 1000             # most points of one bearing frame used; excess dropped (points_over_cap)
     # -- initialisation ---------------------------------------------------------------------
     initial_pose: [0.0, 0.0, 0.0]      # z_0 [m, m, rad]: the known initial pose = map origin

@@ -29,6 +29,9 @@ Imperfect input (each case counted under its key in ``counters`` and reported on
   with ``reset_on_backward_jump``, else it is rejected as backwards.
 * non-finite wheel speeds or inertial increment: rejected (``<s>_nonfinite``); its stamp still
   counts as delivered, so the sample is then treated as missing.
+* wheel speeds or an inertial increment faster than ``max_speed`` or ``max_turn_rate``
+  (finite but implausible, e.g. 1e155): rejected (``<s>_implausible``), treated as missing
+  likewise.
 * inertial increment whose interval is not [t_k - dt_vis, t_k]: rejected
   (``inertial_bad_interval``).
 * stamps off the grid: rejected (``<s>_off_grid``); data older than t_0 when tick 0 starts is
@@ -96,7 +99,8 @@ def _counter_keys() -> list[str]:
     for s in STREAMS:
         keys += [f'{s}_received', f'{s}_rejected', f'{s}_backwards', f'{s}_duplicate',
                  f'{s}_off_grid', f'{s}_late', f'{s}_malformed', f'{s}_time_glitch']
-    keys += ['wheel_speeds_nonfinite', 'wheel_speeds_before_start', 'inertial_nonfinite',
+    keys += ['wheel_speeds_nonfinite', 'wheel_speeds_implausible', 'wheel_speeds_before_start',
+             'inertial_nonfinite', 'inertial_implausible',
              'inertial_bad_interval', 'inertial_before_start', 'stamp_backwards',
              'points_dropped', 'points_nonfinite', 'points_zero', 'points_duplicate_id',
              'points_outside_fov', 'points_bad_norm', 'points_over_cap', 'inertial_unused',
@@ -273,10 +277,35 @@ class TickAssembler:
         if not np.all(np.isfinite(omega)):
             return self._reject(s, 'nonfinite', f'non-finite wheel speeds {omega.tolist()} at '
                                 f'{stamp} ns; the sample counts as missing')
+        why = self._implausible_wheels(omega)
+        if why:
+            return self._reject(s, 'implausible', f'wheel speeds {omega.tolist()} at {stamp} ns: '
+                                f'{why}; the sample counts as missing')
         if self.started and not self._admit_wheel(stamp):
             return []
         self.streams[s].pending[stamp] = omega.copy()
         return self._advance()
+
+    def _implausible_wheels(self, omega: np.ndarray) -> Optional[str]:
+        """Why finite wheel speeds cannot be a robot's (``max_speed``, ``max_turn_rate``)."""
+        s = self.settings
+        rim = np.array([s.wheel_radius_right, s.wheel_radius_left]) * omega
+        if s.max_speed > 0 and np.max(np.abs(rim)) > s.max_speed:
+            return f'a rim speed above max_speed = {s.max_speed:g} m/s'
+        if s.max_turn_rate > 0 and abs(rim[0] - rim[1]) / s.wheel_separation > s.max_turn_rate:
+            return f'a turn rate above max_turn_rate = {s.max_turn_rate:g} rad/s'
+        return None
+
+    def _implausible_increment(self, delta: np.ndarray) -> Optional[str]:
+        """Why a finite inertial increment cannot be a robot's (``max_speed``,
+        ``max_turn_rate``, over one visual period)."""
+        s = self.settings
+        dt_vis = self.dt_vis_ns * 1e-9
+        if s.max_speed > 0 and np.hypot(delta[0], delta[1]) > s.max_speed * dt_vis:
+            return f'faster than max_speed = {s.max_speed:g} m/s'
+        if s.max_turn_rate > 0 and abs(delta[2]) > s.max_turn_rate * dt_vis:
+            return f'turning faster than max_turn_rate = {s.max_turn_rate:g} rad/s'
+        return None
 
     def _add_inertial(self, rec: InertialDelta) -> list[TickEstimate]:
         s = 'inertial'
@@ -294,6 +323,10 @@ class TickAssembler:
         if not np.all(np.isfinite(delta)):
             return self._reject(s, 'nonfinite', f'non-finite increment {delta.tolist()} ending '
                                 f'at {end} ns; it counts as missing')
+        why = self._implausible_increment(delta)
+        if why:
+            return self._reject(s, 'implausible', f'increment {delta.tolist()} ending at {end} '
+                                f'ns: {why}; it counts as missing')
         if int(rec.start_ns) != end - self.dt_vis_ns:
             return self._reject(s, 'bad_interval', f'increment over [{rec.start_ns}, {end}] ns is '
                                 f'not one visual period of {self.dt_vis_ns} ns')

@@ -187,13 +187,34 @@ def test_duplicate_ids_drop_every_point_of_that_id(scenario):
     assert_reported_once(logs, 'points_duplicate_id')
 
 
+WHEEL_FAULTS = {'nan': [np.nan, 1.0], 'huge': [1e155, 1e155],     # 1e155: max_speed
+                'spin': [301.0, -301.0]}     # rims 30.1 m/s: max_speed; w 1,400 rad/s too
+"""Wheel speeds [rad/s] the TickAssembler rejects, for R = 0.1 m, D = 0.043 m."""
+
+
+def test_a_fast_turn_alone_is_implausible(scenario):
+    settings, _ = scenario          # rims 5 m/s, within max_speed; turn 232 rad/s is not
+    assert (settings.dt_vis, settings.wheel_separation) == (0.1, 0.043)
+    with TickAssembler(settings) as a:
+        assert a._implausible_wheels(np.array([50.0, -50.0])).startswith('a turn rate above')
+        assert a._implausible_wheels(np.array([50.0, 49.0])) is None          # 2.3 rad/s
+        assert a._implausible_increment(np.array([1.5, 1.5, 0.0])) is not None  # 21 m/s
+        assert a._implausible_increment(np.array([1.0, 1.0, 0.0])) is None      # 14 m/s
+        assert a._implausible_increment(np.array([0.0, 0.0, -6.5])) is not None  # 65 rad/s
+    off = dataclasses.replace(settings, max_speed=0.0, max_turn_rate=0.0)
+    with TickAssembler(off) as a:
+        assert a._implausible_wheels(np.array([1e155, -1e155])) is None
+        assert a._implausible_increment(np.array([1e155, 0.0, 1e155])) is None
+
+
 @pytest.mark.parametrize('slot', [0, 4, 9])
-@pytest.mark.parametrize('fault', ['nan', 'missing'])
+@pytest.mark.parametrize('fault', ['nan', 'huge', 'spin', 'missing'])
 def test_wheel_gap_is_held(scenario, slot, fault):
     settings, ticks = scenario
     k = 7
     w = ticks[k].odometry[slot]
-    new = WheelSpeeds(w.stamp_ns, np.array([np.nan, 1.0])) if fault == 'nan' else None
+    new = WheelSpeeds(w.stamp_ns, np.array(WHEEL_FAULTS[fault])) if fault in WHEEL_FAULTS \
+        else None
     out, counters, logs, _ = feed(settings, replace_at(stream_records(ticks), 'wheel_speeds',
                                                        w.stamp_ns, new))
 
@@ -206,18 +227,26 @@ def test_wheel_gap_is_held(scenario, slot, fault):
     assert_identical(out, direct(settings, ticks, hold))
     assert counters['odometry_gaps'] == 1
     assert_reported_once(logs, 'odometry_gaps')
-    if fault == 'nan':
-        assert counters['wheel_speeds_nonfinite'] == 1
-        assert_reported_once(logs, 'wheel_speeds_nonfinite')
+    kind = {'nan': 'wheel_speeds_nonfinite', 'huge': 'wheel_speeds_implausible',
+            'spin': 'wheel_speeds_implausible'}.get(fault)
+    if kind:
+        assert counters[kind] == 1 and counters['wheel_speeds_rejected'] == 1
+        assert_reported_once(logs, kind)
     assert_finite(out)
 
 
-@pytest.mark.parametrize('fault', ['nan', 'missing'])
+INERTIAL_FAULTS = {'nan': [0.0, np.nan, 0.0], 'huge': [1e155, 0.0, 0.0],
+                   'fast': [2.5, 0.0, 0.0], 'turn': [0.0, 0.0, 6.5]}
+"""Inertial increments over dt_vis = 0.1 s that are rejected: 25 m/s, 65 rad/s."""
+
+
+@pytest.mark.parametrize('fault', ['nan', 'huge', 'fast', 'turn', 'missing'])
 def test_missing_inertial_is_replaced_by_odometry(scenario, fault):
     settings, ticks = scenario
     k = 12
     u = ticks[k].inertial
-    new = dataclasses.replace(u, delta=np.array([0.0, np.nan, 0.0])) if fault == 'nan' else None
+    new = dataclasses.replace(u, delta=np.array(INERTIAL_FAULTS[fault])) \
+        if fault in INERTIAL_FAULTS else None
     out, counters, logs, _ = feed(settings, replace_at(stream_records(ticks), 'inertial',
                                                        u.end_ns, new))
 
@@ -228,6 +257,10 @@ def test_missing_inertial_is_replaced_by_odometry(scenario, fault):
     assert_identical(out, direct(settings, ticks, substitute))
     assert counters['inertial_missing'] == 1
     assert_reported_once(logs, 'inertial_missing')
+    if fault in INERTIAL_FAULTS:
+        kind = 'inertial_nonfinite' if fault == 'nan' else 'inertial_implausible'
+        assert counters[kind] == 1 and counters['inertial_rejected'] == 1
+        assert_reported_once(logs, kind)
     assert_finite(out)
 
 

@@ -1,8 +1,11 @@
 """One hostile message in the middle of a valid circle stream, then 20 valid ticks, into a
 running estimator_node (in-process, DDS on loopback): every tick is still published, finite
-and with a positive definite covariance, and /diagnostics counts what was rejected."""
+and with a positive definite covariance, and /diagnostics counts what was rejected. The bad
+message is a bearing frame, or a wheel-speed sample or inertial increment of 1e155 (finite,
+so only the max_speed gate catches it before the estimator)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +14,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from bcmhe_ros.core.measurements import BearingFrame
+from bcmhe_ros.core.measurements import BearingFrame, WheelSpeeds
 from bcmhe_ros.eval.evaluation import settings_for_scenario
 from bcmhe_ros.ros import conversions as conv
 from bcmhe_ros.ros import topics
@@ -46,10 +49,23 @@ def _burst(y):
     return conv.bearings_to_msg(BearingFrame(y.stamp_ns, ids, Y))
 
 
+def _huge_wheels(w):
+    return conv.wheel_speeds_to_msg(WheelSpeeds(w.stamp_ns, np.array([1e155, 1e155])))
+
+
+def _huge_inertial(u):
+    return conv.inertial_to_msg(dataclasses.replace(u, delta=np.array([1e155, 0.0, 0.0])))
+
+
 CASES = {'norm_1e155': (_huge(1e155), {'points_bad_norm': 1}),
          'norm_1e120': (_huge(1e120), {'points_bad_norm': 1}),
          'big_endian': (_big_endian, None),
-         'burst_20000': (_burst, None)}
+         'burst_20000': (_burst, None),
+         'wheels_1e155': (_huge_wheels, {'wheel_speeds_implausible': 1, 'odometry_gaps': 1,
+                                         'estimator_restored': 0}),
+         'inertial_1e155': (_huge_inertial, {'inertial_implausible': 1, 'inertial_missing': 1,
+                                             'estimator_restored': 0})}
+"""case -> (the bad message made from the tick's own record, counters it must leave)."""
 
 
 @pytest.mark.parametrize('case', list(CASES))
@@ -72,13 +88,16 @@ def test_one_bad_bearing_frame_then_20_good_ticks(context, case):
         spin_until(executor, lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
                    and est.pose_pub.get_subscription_count() >= 1
                    and est.diagnostics_pub.get_subscription_count() >= 1, 20.0, 'discovery')
+        bad = case.split('_')[0]
         for t in ticks:
-            for w in t.odometry:
-                pubs['wheel_speeds'].publish(conv.wheel_speeds_to_msg(w))
+            for i, w in enumerate(t.odometry):
+                pubs['wheel_speeds'].publish(make_bad(w) if (bad, t.k, i) == ('wheels', BAD_TICK, 4)
+                                             else conv.wheel_speeds_to_msg(w))
             if t.inertial is not None:
-                pubs['inertial'].publish(conv.inertial_to_msg(t.inertial))
-            pubs['bearings'].publish(make_bad(t.bearings) if t.k == BAD_TICK
-                                     else conv.bearings_to_msg(t.bearings))
+                pubs['inertial'].publish(make_bad(t.inertial) if (bad, t.k) == ('inertial', BAD_TICK)
+                                         else conv.inertial_to_msg(t.inertial))
+            pubs['bearings'].publish(make_bad(t.bearings) if t.k == BAD_TICK and bad not in
+                                     ('wheels', 'inertial') else conv.bearings_to_msg(t.bearings))
             executor.spin_once(timeout_sec=0.0)
         spin_until(executor, lambda: len(probe.poses) >= n
                    and probe.last_diagnostics().get('ticks') == str(n), 60.0,
