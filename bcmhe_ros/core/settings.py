@@ -193,9 +193,10 @@ class EstimatorSettings:
                "restarts the estimator instead of being rejected as backwards.")
     max_speed: float = setting(
         20.0, "[m/s] Plausibility of the motion input: a wheel-speed sample whose rim speed "
-              "R omega exceeds this in magnitude, or an inertial increment whose translation over dt_vis is "
-              "faster, is rejected and counted (<stream>_implausible) and then treated as "
-              "missing (a finite 1e155 would otherwise reach the estimator). 0 = no check.",
+              "R omega exceeds this in magnitude, or an inertial increment whose translation "
+              "over dt_vis is faster, is rejected and counted (<stream>_implausible) and then "
+              "treated as missing (a finite 1e155 would otherwise reach the estimator). "
+              "0 = no check.",
         low=0.0, strict=False)
     max_turn_rate: float = setting(
         60.0, "[rad/s] Likewise for turning: the wheels' (R_r omega_r - R_l omega_l) / D, or "
