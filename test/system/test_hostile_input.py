@@ -69,7 +69,7 @@ CASES = {'norm_1e155': (_huge(1e155), {'points_bad_norm': 1}),
 
 
 @pytest.mark.parametrize('case', list(CASES))
-def test_one_bad_bearing_frame_then_20_good_ticks(context, case):
+def test_one_bad_message_then_20_good_ticks(context, case):
     make_bad, expected = CASES[case]
     cfg = load_scenario('circle', {'duration': (BAD_TICK + GOOD_AFTER) * 0.1})
     settings = settings_for_scenario(cfg)
