@@ -372,11 +372,12 @@ def test_gzip_files_give_the_same_errors_with_file_and_line(tmp_path):
     (d / 'Robot3_Measurement.dat.gz').write_bytes(data[:len(data) // 2])
     with pytest.raises(MrclamFormatError, match=r'Robot3_Measurement\.dat\.gz:\d+: cannot read'):
         import_mrclam(str(d), ROBOT, str(tmp_path / 'x.mcap'))
+    assert main([str(d), '--robot', '3', '-o', str(tmp_path / 'x.mcap')]) == 1   # bad data
     (d / 'Barcodes.dat.gz').unlink()
     with pytest.raises(MrclamFormatError,
                        match=r'Barcodes\.dat: no such file \(nor Barcodes\.dat\.gz\)'):
         load_run(str(d), ROBOT)
-    assert main([str(d), '--robot', '3', '-o', str(tmp_path / 'x.mcap')]) == 1
+    assert main([str(d), '--robot', '3', '-o', str(tmp_path / 'x.mcap')]) == 2   # user error
 
 
 # --- run_bag ----------------------------------------------------------------------------------
