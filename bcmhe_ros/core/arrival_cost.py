@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from . import layout_kernels
-from .casadi_eval import NativeFunction
+from .casadi_eval import NativeFunction, built_under_lock
 from .models import Models, bearing
 from .worker_pool import JobList, WorkerPool, kept_too_large
 
@@ -49,6 +49,7 @@ def _inv2(S):
     return ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
 
 
+@built_under_lock
 def build_corrections():
     """The two per-landmark corrections as CasADi functions (H_z, H_l from AD of eq:bearing):
 

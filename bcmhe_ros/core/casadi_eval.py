@@ -8,6 +8,7 @@ can evaluate the same function concurrently (CasADi releases the GIL while it ev
 """
 from __future__ import annotations
 
+import functools
 import threading
 
 import casadi as ca
@@ -15,6 +16,23 @@ import numpy as np
 
 from . import gil_free
 from .c_compiler import CC_FLAGS, c_compiler, cache_dir, cached_build  # noqa: F401 (re-exported)
+
+SYMBOLIC_LOCK = threading.RLock()
+"""Held while CasADi symbolic expressions are built (and their C code generated). CasADi
+releases the GIL inside its calls, and its symbolic graphs share nodes (cached constants)
+whose reference counts are not atomic: two estimators built at once in two threads crashed
+the process once (a segfault in ``ca.jacobian`` while the other thread was in
+``ca.Function``). Evaluating built Functions needs no lock."""
+
+
+def built_under_lock(build):
+    """Decorator: ``build`` (a function that makes CasADi expressions) runs under
+    ``SYMBOLIC_LOCK``."""
+    @functools.wraps(build)
+    def locked(*args, **kwargs):
+        with SYMBOLIC_LOCK:
+            return build(*args, **kwargs)
+    return locked
 
 
 def _require_dense(function: ca.Function) -> None:

@@ -21,6 +21,7 @@ from threadpoolctl import threadpool_limits
 from .algorithm import Algorithm1
 from .anchored_mhe import AnchoredMhe
 from .batch_mhe import BatchMhe
+from .casadi_eval import SYMBOLIC_LOCK
 from .estimate import TickEstimate
 from .guard import EstimatorFault, estimate_is_sound, restore, snapshot
 from .measurements import has_duplicates
@@ -41,7 +42,8 @@ class BcdMhe:
         self.settings = settings or EstimatorSettings()
         if self.settings.blas_threads > 0:
             threadpool_limits(limits=self.settings.blas_threads, user_api="blas")
-        self.engine = METHODS[self.settings.method](self.settings)
+        with SYMBOLIC_LOCK:           # its CasADi functions are built and generated here
+            self.engine = METHODS[self.settings.method](self.settings)
         self.models = self.engine.models
         self.faults: list = []
 

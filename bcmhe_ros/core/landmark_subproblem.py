@@ -18,11 +18,12 @@ import casadi as ca
 import numpy as np
 
 from . import layout_kernels
-from .casadi_eval import NativeFunction
+from .casadi_eval import NativeFunction, built_under_lock
 from .models import bearing
 from .worker_pool import JobList, WorkerPool, kept_too_large
 
 
+@built_under_lock
 def build_landmark_solver(window: int, iterations: int, max_step: float) -> ca.Function:
     """One landmark's unrolled, monotone Gauss-Newton solve of (P_k,l,j) for a window of W states.
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .casadi_eval import BufferedFunction, compiled
+from .casadi_eval import BufferedFunction, built_under_lock, compiled
 from .robot import RobotParams
 
 BATCH_BUCKET = 16
@@ -55,6 +55,7 @@ class Models:
     All CasADi functions are built once here; the estimator reuses them every tick.
     """
 
+    @built_under_lock
     def __init__(self, robot: RobotParams, dt_odo: float, m: int, compile_functions: bool = False):
         if not (dt_odo > 0.0):
             raise ValueError(f"dt_odo must be > 0, got {dt_odo!r}")

@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 
 from . import layout_kernels
-from .casadi_eval import NativeFunction
+from .casadi_eval import NativeFunction, built_under_lock
 from .models import bearing
 from .worker_pool import JobList, WorkerPool, kept_too_large
 
@@ -47,6 +47,7 @@ def plan_state_chunks(counts) -> list:
     return out
 
 
+@built_under_lock
 def build_bearing_block() -> ca.Function:
     """Gauss-Newton contribution of one bearing to (P_k,z), with Jacobian by CasADi AD.
 

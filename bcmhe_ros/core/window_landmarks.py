@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from .batched import inv2, left2
-from .casadi_eval import NativeFunction
+from .casadi_eval import NativeFunction, built_under_lock
 from .models import bearing
 from .worker_pool import WorkerPool
 
@@ -80,6 +80,7 @@ def prior_residual(l, zeta_a, l0, G, za, B, f, p0, anchor_frame: bool):
     return seen - rel0 - (G - G_rigid) @ d - B @ f
 
 
+@built_under_lock
 def build_landmark_block(W: int, anchor_frame: bool = True) -> ca.Function:
     """Gauss-Newton terms of one landmark over a window of W states (see module doc).
 

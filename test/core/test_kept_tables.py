@@ -193,3 +193,33 @@ def test_two_estimators_stepping_at_once_in_two_threads_give_their_own_estimates
         assert got is not None and len(got) == len(alone)
         for a, b in zip(got, alone):
             assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_casadi_expressions_are_built_under_the_symbolic_lock(monkeypatch):
+    """CasADi releases the GIL inside its calls and shares cached constant nodes between
+    graphs, so two estimators built at once in two threads once crashed the process. Every
+    ca.jacobian / ca.Function made while building an estimator (any method) or one of the
+    stages' functions is made with ``SYMBOLIC_LOCK`` held by the building thread."""
+    import casadi as ca
+
+    from bcmhe_ros.core import arrival_cost, landmark_subproblem, state_subproblem
+    from bcmhe_ros.core import window_landmarks
+    from bcmhe_ros.core.casadi_eval import SYMBOLIC_LOCK
+    from bcmhe_ros.core.estimator import BcdMhe
+    from bcmhe_ros.core.settings import profile
+
+    held = []
+    for name in ("jacobian", "Function"):
+        original = getattr(ca, name)
+
+        def spy(*args, _original=original, **kwargs):
+            held.append(SYMBOLIC_LOCK._is_owned())
+            return _original(*args, **kwargs)
+        monkeypatch.setattr(ca, name, spy)
+    for name in ("anchored", "paper", "batch"):
+        BcdMhe(profile(name)).close()
+    landmark_subproblem.build_landmark_solver(5, 2, 1.0)
+    arrival_cost.build_corrections()
+    window_landmarks.build_landmark_block(5)
+    state_subproblem.build_bearing_block()
+    assert len(held) > 20 and all(held), (len(held), held.count(False))
