@@ -19,7 +19,7 @@ from .c_compiler import CC_FLAGS, c_compiler, cache_dir, cached_build  # noqa: F
 
 SYMBOLIC_LOCK = threading.RLock()
 """Held while CasADi symbolic expressions are built (and their C code generated). CasADi
-releases the GIL inside its calls, and its symbolic graphs share nodes (cached constants)
+can release the GIL inside its calls, and its symbolic graphs share nodes (cached constants)
 whose reference counts are not atomic: two estimators built at once in two threads crashed
 the process once (a segfault in ``ca.jacobian`` while the other thread was in
 ``ca.Function``). Evaluating built Functions needs no lock."""
