@@ -196,7 +196,7 @@ def test_two_estimators_stepping_at_once_in_two_threads_give_their_own_estimates
 
 
 def test_casadi_expressions_are_built_under_the_symbolic_lock(monkeypatch):
-    """CasADi releases the GIL inside its calls and shares cached constant nodes between
+    """CasADi can release the GIL inside its calls and shares cached constant nodes between
     graphs, so two estimators built at once in two threads once crashed the process. Every
     ca.jacobian / ca.Function made while building an estimator (any method) or one of the
     stages' functions is made with ``SYMBOLIC_LOCK`` held by the building thread."""
