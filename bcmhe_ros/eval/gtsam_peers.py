@@ -25,8 +25,11 @@ analytic Jacobians (the wheel factor's d f_dis / d z from CasADi's AD of ``Model
   after the update of tick k (its wall time recorded). A landmark is held back, its bearings
   buffered, until a ``Gate`` passes (parallax between its first and latest ray, spread and
   reprojection chi2 of its triangulation from the current pose estimates, depth, range);
-  without the gate iSAM2 linearises bearing-only landmarks at a guessed depth and fails or
-  drifts. Optionally the marginal covariance of z_k every n-th tick (for the NEES).
+  with neither the gate nor a prior iSAM2 linearises bearing-only landmarks at a guessed
+  depth and fails or drifts. Optionally the marginal covariance of z_k every n-th tick (for
+  the NEES). With ``entry_prior`` a landmark enters at once with an initialisation prior
+  (``birth_factor``, relative to the pose that saw it) instead; with ``lag_ticks`` N it is
+  GTSAM's fixed-lag smoother over the last N+1 poses (the MHE with the exact arrival cost).
 * ``run_batch_lm`` — offline: Levenberg-Marquardt over the whole run (uses future data, so it
   bounds every causal estimator), started from inertial dead reckoning and triangulated
   landmarks; landmarks that are practically unobservable are left out.
@@ -192,6 +195,32 @@ def bearing_factor(kz, kl, y, R_vis, huber: Optional[float] = None):
     return gtsam.CustomFactor(noise, [kz, kl], err)
 
 
+def birth_factor(kz, kl, z_birth, mean, cov):
+    """A landmark's initialisation prior relative to the pose it was initialised from:
+    e = R(-theta_k)(l_j - x_k) - m, m = R(-theta_b)(mean - x_b) at the birth estimate z_b,
+    covariance R(-theta_b) cov R(-theta_b)^T. It moves with z_k, as the BCD-MHE's birth
+    conditional does (G = G_rigid, ``core.anchored_mhe``); a prior on l_j in the map frame
+    would claim the drifting pose estimate of that tick as known."""
+    z_b = np.asarray(z_birth, float)
+    c, s = math.cos(z_b[2]), math.sin(z_b[2])
+    Rb = np.array([[c, s], [-s, c]])
+    m = Rb @ (np.asarray(mean, float) - z_b[:2])
+    noise = gtsam.noiseModel.Gaussian.Covariance(Rb @ np.asarray(cov, float) @ Rb.T)
+
+    def err(this, v, H):
+        z, l = v.atVector(kz), v.atPoint2(kl)
+        c, s = math.cos(z[2]), math.sin(z[2])
+        Rt = np.array([[c, s], [-s, c]])
+        d = l - z[:2]
+        if H is not None:
+            dRt = np.array([[-s, c], [-c, -s]])
+            H[0] = np.hstack([-Rt, (dRt @ d)[:, None]])
+            H[1] = Rt
+        return Rt @ d - m
+
+    return gtsam.CustomFactor(noise, [kz, kl], err)
+
+
 def stacked_bearing_factor(kz, lkeys, Y, R_vis):
     """All bearings of one tick: e = [y_j - h(z_k, l_j)]_j (2M,), blockdiag(R_vis, ...): the
     cost of M ``bearing_factor``s, evaluated in one vectorised call."""
@@ -287,22 +316,78 @@ class PeerFailure(RuntimeError):
 
 
 # --- iSAM2 (causal) ----------------------------------------------------------------------------------
+class _Smoother:
+    """One interface over ``gtsam.ISAM2`` (everything kept) and ``IncrementalFixedLagSmoother``
+    (poses z_{k-n}..z_k kept; the timestamps are tick indices, so no float rounding decides
+    what leaves; landmarks get the current tick's stamp at every update and never leave)."""
+
+    def __init__(self, params, lag_ticks: Optional[int]):
+        self.lag_ticks = lag_ticks
+        if lag_ticks is None:
+            self.isam = gtsam.ISAM2(params)
+        else:
+            self.isam = gtsam.IncrementalFixedLagSmoother(float(lag_ticks) + 0.5, params)
+        self.landmarks = []
+
+    def update(self, k, graph, values, new_landmarks):
+        if self.lag_ticks is None:
+            self.isam.update(graph, values)
+            return
+        self.landmarks.extend(new_landmarks)
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        stamps.insert((X(k), float(k)))
+        for j in self.landmarks:
+            stamps.insert((L(j), float(k)))
+        self.isam.update(graph, values, stamps)
+
+    def vector(self, key):
+        return np.asarray(self.isam.calculateEstimateVector(key), float)
+
+    def point2(self, key):
+        return np.asarray(self.isam.calculateEstimatePoint2(key), float)
+
+    def covariance(self, key):
+        return np.asarray(self.isam.marginalCovariance(key), float)
+
+
 def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
+              lag_ticks: Optional[int] = None, entry_prior: Optional[Callable] = None,
+              entry_frame: str = "pose",
               relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
               cov_every: int = 0, landmark_covariances: bool = False,
               z0=(0.0, 0.0, 0.0)) -> dict:
     """Causal iSAM2 over simulator ticks of scenario ``cfg`` (noise model, robot, sensor range).
+
+    ``lag_ticks`` n: a fixed-lag smoother instead (GTSAM's ``IncrementalFixedLagSmoother``):
+    after the update of tick k only z_{k-n}..z_k are variables, older poses are marginalised
+    exactly (their dense Gaussian, linearised where they left) and the landmarks are kept for
+    ever. With n = the BCD-MHE's horizon N it is the moving horizon estimator with the exact
+    arrival cost: the same window, no block-diagonal approximation. A held-back landmark then
+    keeps only its rays from poses still in the window.
+
+    ``entry_prior(z, y) -> (mean (2,), cov (2, 2))``: each landmark enters at its first bearing
+    y from the predicted pose z with that prior (``core.landmark_init``'s initialisation, as the
+    BCD-MHE does) and no gate; None: it is held back until ``gate`` passes. ``entry_frame``
+    "pose": the prior is a ``birth_factor`` on (z_k, l_j), relative to the pose that saw it,
+    as the BCD-MHE's; "map": a prior on l_j alone (``landmark_prior_factor``), which claims
+    that tick's pose estimate as exact (2-3x worse in the corridors: README, "Two more
+    GTSAM peers").
 
     ``cov_every`` n > 0: the marginal covariance of z_k at every tick k with k % n == 0
     (computed after the tick's timer stopped). ``landmark_covariances``: the final marginals
     of the mapped landmarks. Raises ``PeerFailure`` (naming the tick) if an update fails.
 
     Returns a dict: poses (K,3) causal estimates; tick_s (K,) wall time of each tick (factor
-    construction, gate, update, estimate); update_s (K,) the ``ISAM2.update`` alone;
-    landmarks {id: (2,)} and smoothed_poses (K,3) after the last update; pose_covariances
-    {k: (3,3)}; landmark_covariances {id: (2,2)}; n_mapped, n_never_mapped, held_ticks_mean /
-    _max (ticks a landmark waited at the gate), rejections (gate counters), gate.
+    construction, gate, update, estimate); update_s (K,) the ``update`` alone; landmarks
+    {id: (2,)} and smoothed_poses (K,3) after the last update (with a lag: each pose as the
+    last update that held it left it); pose_covariances {k: (3,3)}; landmark_covariances
+    {id: (2,2)}; n_mapped, n_never_mapped, held_ticks_mean / _max (ticks a landmark waited at
+    the gate), rejections (gate counters), gate.
     """
+    if entry_frame not in ("pose", "map"):
+        raise ValueError(f"entry_frame must be 'pose' or 'map', not {entry_frame!r}")
+    if lag_ticks is not None and int(lag_ticks) < 1:
+        raise ValueError(f"lag_ticks must be >= 1 (or None), not {lag_ticks!r}")
     R_vis = np.asarray(cfg.R_vis, float)
     R_inv = np.linalg.inv(R_vis)
     Q_in = np.asarray(cfg.Q_in, float)
@@ -310,10 +395,10 @@ def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
     params.relinearizeSkip = relinearize_skip
-    isam = gtsam.ISAM2(params)
+    isam = _Smoother(params, lag_ticks)
     chi2_limit = {}
 
-    poses, tick_s, update_s, pose_cov = [], [], [], {}
+    poses, tick_s, update_s, pose_cov, smoothed = [], [], [], {}, {}
     causal = {}                       # k -> causal estimate of z_k (the gate's cheap checks)
     mapped, held, waited = set(), {}, []
     rejections = {"residual": 0, "sigma": 0, "depth": 0, "range": 0, "degenerate": 0}
@@ -340,8 +425,20 @@ def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
                 seen_keys.append(L(j))
                 seen_y.append(y)
                 continue
+            if entry_prior is not None:
+                mean, cov = entry_prior(z_pred, np.asarray(y, float))
+                new.append(j)
+                values.insert(L(j), np.asarray(mean, float))
+                graph.add(birth_factor(X(k), L(j), z_pred, mean, cov) if entry_frame == "pose"
+                          else landmark_prior_factor(L(j), mean, cov))
+                seen_keys.append(L(j))
+                seen_y.append(y)
+                waited.append(0)
+                continue
             obs = held.setdefault(j, [])
             obs.append((k, np.asarray(y, float)))
+            if lag_ticks is not None:         # only rays from poses still in the window
+                obs[:] = [(kk, yy) for kk, yy in obs if kk >= k - lag_ticks]
             if len(obs) < 3:
                 continue
             k_first, y_first = obs[0]
@@ -349,8 +446,7 @@ def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
             if parallax_deg(d[0], d[1]) < gate.min_parallax_deg:
                 continue
             # triangulated from the CURRENT estimates of the poses that saw it
-            Zs = np.stack([z_pred if kk == k else isam.calculateEstimateVector(X(kk))
-                           for kk, _ in obs])
+            Zs = np.stack([z_pred if kk == k else isam.vector(X(kk)) for kk, _ in obs])
             tri = triangulate(Zs, np.stack([yy for _, yy in obs]), R_inv)
             if tri is None:
                 rejections["degenerate"] += 1
@@ -377,27 +473,30 @@ def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
             graph.add(stacked_bearing_factor(X(k), seen_keys, np.stack(seen_y), R_vis))
         ta = time.perf_counter()
         try:
-            isam.update(graph, values)
-            z_prev = np.asarray(isam.calculateEstimateVector(X(k)), float)
+            isam.update(k, graph, values, new)
+            z_prev = isam.vector(X(k))
         except RuntimeError as e:         # IndeterminantLinearSystemException and friends
             raise PeerFailure(f"iSAM2 update at tick {k}: {' '.join(str(e).split())[:300]}") from e
         tb = time.perf_counter()
         for j in new:
             mapped.add(j)
-            del held[j]
+            held.pop(j, None)
         causal[k] = z_prev
         poses.append(z_prev.copy())
         tick_s.append(tb - t0)
         update_s.append(tb - ta)
+        if lag_ticks is not None and k >= lag_ticks:     # the oldest pose, leaving next tick
+            smoothed[k - lag_ticks] = isam.vector(X(k - lag_ticks))
         if cov_every and k % cov_every == 0:
-            pose_cov[k] = np.asarray(isam.marginalCovariance(X(k)), float)
-    est = isam.calculateEstimate()
-    lcov = ({j: np.asarray(isam.marginalCovariance(L(j)), float) for j in sorted(mapped)}
-            if landmark_covariances else {})
+            pose_cov[k] = isam.covariance(X(k))
+    for kk in range(len(poses)):
+        if kk not in smoothed:
+            smoothed[kk] = isam.vector(X(kk))
+    lcov = ({j: isam.covariance(L(j)) for j in sorted(mapped)} if landmark_covariances else {})
     return {
         "poses": np.array(poses), "tick_s": np.array(tick_s), "update_s": np.array(update_s),
-        "landmarks": {j: np.asarray(est.atPoint2(L(j)), float) for j in sorted(mapped)},
-        "smoothed_poses": np.stack([est.atVector(X(k)) for k in range(len(poses))]),
+        "landmarks": {j: isam.point2(L(j)) for j in sorted(mapped)},
+        "smoothed_poses": np.stack([smoothed[kk] for kk in range(len(poses))]),
         "pose_covariances": pose_cov, "landmark_covariances": lcov,
         "n_mapped": len(mapped), "n_never_mapped": len(held),
         "held_ticks_mean": float(np.mean(waited)) if waited else float("nan"),
@@ -597,8 +696,8 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
     (``eq:odo_meas`` with G Q_odo G^T plus ``wheel_cov_floor`` I, as the estimator's wheel
     link), every bearing with R_vis, and each landmark entering at its first sighting with
     exactly the estimator's initialisation prior (``core.landmark_init.initialise_landmarks``:
-    the measured range when ``landmark_init_range_sigma`` > 0), so no parallax gate is needed
-    and both see the same information. The bearing gates of the estimator (field of view, then
+    the measured range when ``landmark_init_range_sigma`` > 0), relative to the pose that saw
+    it (``birth_factor``), so no parallax gate is needed and both see the same information. The bearing gates of the estimator (field of view, then
     ``bearing_offset``) are applied alike. ``huber``: each bearing its own factor with that
     Huber kernel (None: the plain Gaussian bearings, one stacked factor per tick).
     ``progress(k, seconds of tick k)`` is called after each tick. ``cov_every`` n > 0: the
@@ -640,7 +739,7 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
                 r = None if R is None else R[i:i + 1]
                 lm, Pm = initialise_landmarks(settings, z_pred, y[None], r)
                 values.insert(L(j), lm[0])
-                graph.add(landmark_prior_factor(L(j), lm[0], Pm[0]))
+                graph.add(birth_factor(X(k), L(j), z_pred, lm[0], Pm[0]))
                 mapped.add(j)
             seen_keys.append(L(j))
             seen_y.append(y)

@@ -12,13 +12,21 @@ layout is fixed by its ``landmarks.seed``; seed i draws the measurement noise. T
 ``--first-seed`` .. ``--first-seed + --seeds - 1`` (default 0..3): a run of seed i is the same
 whichever study it is part of, so a study can be extended without rerunning it.
 
-Methods (``--methods``, default all), on exactly the same measurements of each (scenario, seed):
+Methods (``--methods``, default all but the ``*_init`` and fixed-lag peers), on exactly the same measurements of each (scenario, seed):
 
 * ``dr_inertial`` — inertial dead reckoning, z_0 + sum of the increments u_k;
 * ``dr_wheels`` — wheel dead reckoning through f_dis (``Models.f_dis_np``);
 * ``isam2`` / ``isam2_wheels`` — GTSAM iSAM2, causal: the estimate of z_k right after the
   update of tick k (``gtsam_peers.run_isam2``), inertial factors only / plus wheel factors;
   its marginal covariance of z_k every ``--cov-every`` ticks gives its NEES;
+* ``isam2_wheels_init`` — iSAM2+wheels with no gate: each landmark enters at its first
+  bearing with our estimator's initialisation prior (``core.landmark_init``), relative to
+  the pose that saw it (``gtsam_peers.birth_factor``), as the BCD-MHE sees it — the
+  full-information causal estimator on exactly our information;
+* ``fls_wheels`` / ``fls_wheels_init`` — GTSAM's ``IncrementalFixedLagSmoother`` over our
+  window (poses z_{k-N}..z_k, N our ``horizon``; older poses marginalised exactly, landmarks
+  kept), with the gate / with our initialisation: a moving horizon estimator with the exact
+  arrival cost, linearised where each pose left the window;
 * ``lm`` / ``lm_wheels`` — GTSAM batch Levenberg-Marquardt over the whole run (offline bound,
   ``gtsam_peers.run_batch_lm``), without / with wheel factors;
 * ``bcmhe`` — our estimator (``eval.feed.feed_ticks``) once per ``--profiles`` name
@@ -71,6 +79,7 @@ from sim_ros.scenario import scenario_path
 
 from ..core import settings as settings_module
 from ..core.angles import wrap_angle
+from ..core.landmark_init import initialise_landmarks
 from ..core.models import Models
 from ..core.settings import PROFILES, EstimatorSettings, profile
 from . import gtsam_peers
@@ -184,9 +193,20 @@ def _dr_wheels(ticks, cfg, job):
     return Estimate(np.array(poses), total_s=time.perf_counter() - t0)
 
 
-def _isam2(use_wheels):
+def _isam2(use_wheels, lag: bool = False, init: bool = False):
+    """iSAM2 (``lag`` False) or the fixed-lag smoother over the BCD-MHE's window (``lag``:
+    z_{k-N}..z_k, N the ``horizon`` of our settings for the run); landmarks held back at the
+    gate, or (``init``) entering at first sighting with our initialisation prior."""
     def run(ticks, cfg, job):
+        st = settings_for_scenario(cfg, **dict(job.settings))
+
+        def entry_prior(z, y):
+            mean, cov = initialise_landmarks(st, z, y[None])
+            return mean[0], cov[0]
+
         r = gtsam_peers.run_isam2(ticks, cfg, use_wheels=use_wheels, cov_every=job.cov_every,
+                                  lag_ticks=int(st.horizon) if lag else None,
+                                  entry_prior=entry_prior if init else None,
                                   landmark_covariances=True, z0=Z0)
         return Estimate(r["poses"], r["landmarks"], r["pose_covariances"],
                         r["landmark_covariances"], r["tick_s"], float(np.sum(r["tick_s"])),
@@ -241,12 +261,20 @@ METHODS = {
     "dr_wheels": Method("wheel DR", _dr_wheels),
     "isam2": Method("iSAM2", _isam2(False)),
     "isam2_wheels": Method("iSAM2+wheels", _isam2(True)),
+    "isam2_wheels_init": Method("iSAM2+wheels, our init", _isam2(True, init=True)),
+    "fls_wheels": Method("fixed-lag N+wheels", _isam2(True, lag=True)),
+    "fls_wheels_init": Method("fixed-lag N+wheels, our init", _isam2(True, lag=True, init=True)),
     "lm": Method("batch LM (offline)", _batch_lm(False)),
     "lm_wheels": Method("batch LM+wheels (offline)", _batch_lm(True)),
 }
 """Method name -> how it runs; ``bcmhe`` (one run per profile, "bcmhe:<profile>") is apart."""
 METHOD_NAMES = tuple(METHODS) + ("bcmhe",)
-_COST = {"isam2": 12.0, "isam2_wheels": 10.0, "lm": 4.0, "lm_wheels": 5.0, "bcmhe": 1.0,
+USES_SETTINGS = ("isam2_wheels_init", "fls_wheels", "fls_wheels_init")
+"""The peers that read our settings (``--set``): the window N and the landmark initialisation."""
+DEFAULT_METHODS = ("dr_inertial", "dr_wheels", "isam2", "isam2_wheels", "lm", "lm_wheels", "bcmhe")
+"""What ``--methods`` runs unless told: the ``*_init`` and fixed-lag peers only when named."""
+_COST = {"isam2": 12.0, "isam2_wheels": 10.0, "isam2_wheels_init": 8.0, "fls_wheels": 8.0,
+         "fls_wheels_init": 8.0, "lm": 4.0, "lm_wheels": 5.0, "bcmhe": 1.0,
          "dr_inertial": 0.01, "dr_wheels": 0.05}
 """Rough relative cost, to start the longest runs first (the order of results is fixed)."""
 
@@ -598,8 +626,8 @@ def _parser(prog: str) -> _Parser:
                    help="number of seeds: first..first+n-1 (default 4)")
     p.add_argument("--first-seed", type=int, default=0,
                    help="the first seed (default 0), to extend a study without rerunning it")
-    p.add_argument("--methods", nargs="+", default=list(METHOD_NAMES), metavar="METHOD",
-                   help=f"of {', '.join(METHOD_NAMES)} (default: all)")
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), metavar="METHOD",
+                   help=f"of {', '.join(METHOD_NAMES)} (default: {' '.join(DEFAULT_METHODS)})")
     p.add_argument("--profiles", nargs="+", default=None, metavar="PROFILE",
                    help=f"profiles of bcmhe, of {', '.join(PROFILES)} (default: "
                         f"{' '.join(default_profiles())})")
@@ -611,7 +639,9 @@ def _parser(prog: str) -> _Parser:
                    help="iSAM2 pose marginals (NEES) every n-th tick; 0 = none (default 5)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="change an estimator setting for every bcmhe run (repeatable), e.g. "
-                        "--set arrival_frame=map --set inflation_landmarks=0")
+                        "--set arrival_frame=map --set inflation_landmarks=0; the *_init and "
+                        "fixed-lag peers take their horizon and landmark initialisation "
+                        "from the same settings")
     p.add_argument("--out", default="runs/suite", help="output directory (default runs/suite)")
     p.add_argument("--trajectories", action="store_true",
                    help="also write every run's poses, truth, pose covariances and final map to "
@@ -712,7 +742,7 @@ def main(argv=None, prog: str = "suite") -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     jobs = [Job(name, str(paths[name]), overrides, seed, m, args.cov_every,
                 series=args.trajectories, sample=args.trajectories,
-                settings=changes if m.startswith("bcmhe:") else ())
+                settings=changes if m.startswith("bcmhe:") or m in USES_SETTINGS else ())
             for name in names for seed in seeds for m in methods]
     size = {n: load_scenario(paths[n], dict(overrides)) for n in names}
     cost = {n: c.n_ticks * (1 + c.landmarks.count / 50) for n, c in size.items()}

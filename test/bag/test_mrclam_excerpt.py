@@ -446,8 +446,8 @@ def test_isam2_peer_on_the_same_measurements(imported, estimates):
     data = mrclam.read_bag(str(bag), settings)
     peer = mrclam.score_isam2(data, settings)
     ours, _tracks = mrclam.score(str(estimates), data, settings)
-    print(f"iSAM2 {peer['isam2_position_rmse_m']:.3f} m, ours {ours['position_rmse_m']:.3f} m, "
-          f"dead reckoning {ours['dr_position_rmse_m']:.3f} m")
+    print(f"iSAM2 {peer['isam2_position_rmse_m']:.3f} m (ANEES {peer['isam2_anees']:.1f}), "
+          f"ours {ours['position_rmse_m']:.3f} m, dead reckoning {ours['dr_position_rmse_m']:.3f} m")
     assert peer['isam2_failed'] is None and peer['isam2_ticks'] == TICKS
     assert peer['isam2_position_rmse_m'] < 0.5 * ours['dr_position_rmse_m']
     assert ours['position_rmse_m'] < 1.5 * peer['isam2_position_rmse_m']

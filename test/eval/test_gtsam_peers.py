@@ -109,12 +109,40 @@ def test_factor_jacobians_vs_numerical_differentiation():
                                v, [gp.X(0), gp.X(1)])
         factor_jacobians_match(gp.bearing_factor(gp.X(0), gp.L(1), RNG.normal(size=2), cfg.R_vis),
                                v, [gp.X(0), gp.L(1)])
+        A = RNG.normal(size=(2, 2))
+        factor_jacobians_match(gp.birth_factor(gp.X(0), gp.L(1), z0 + RNG.normal(size=3),
+                                               RNG.normal(size=2), A @ A.T + 0.1 * np.eye(2)),
+                               v, [gp.X(0), gp.L(1)])
         Y = RNG.normal(size=(2, 2))
         stacked = gp.stacked_bearing_factor(gp.X(1), [gp.L(1), gp.L(2)], Y, cfg.R_vis)
         factor_jacobians_match(stacked, v, [gp.X(1), gp.L(1), gp.L(2)])
         single = sum(gp.bearing_factor(gp.X(1), gp.L(i + 1), Y[i], cfg.R_vis).error(v)
                      for i in range(2))
         assert stacked.error(v) == pytest.approx(single, rel=1e-12)
+
+
+def test_birth_factor_is_the_map_prior_at_birth_and_moves_with_its_pose():
+    """At the birth pose the relative prior costs what the map-frame prior costs, and a rigid
+    motion of pose and landmark together leaves its cost unchanged."""
+    for _ in range(5):
+        z_b, _ = random_pair()
+        mean = z_b[:2] + RNG.uniform(0.5, 3.0) * np.array([1.0, 0.3])
+        A = RNG.normal(size=(2, 2))
+        cov = A @ A.T + 0.05 * np.eye(2)
+        birth = gp.birth_factor(gp.X(0), gp.L(1), z_b, mean, cov)
+        unary = gp.landmark_prior_factor(gp.L(1), mean, cov)
+        l = mean + RNG.normal(scale=0.3, size=2)
+        v = gtsam.Values()
+        v.insert(gp.X(0), z_b)
+        v.insert(gp.L(1), l)
+        assert birth.error(v) == pytest.approx(unary.error(v), rel=1e-10)
+        # a rigid motion: rotate both about the origin by a, shift by t
+        a, t = RNG.uniform(-1, 1), RNG.normal(size=2)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        w = gtsam.Values()
+        w.insert(gp.X(0), np.r_[R @ z_b[:2] + t, z_b[2] + a])
+        w.insert(gp.L(1), R @ l + t)
+        assert birth.error(w) == pytest.approx(birth.error(v), rel=1e-9)
 
 
 @functools.lru_cache(maxsize=None)
@@ -183,3 +211,85 @@ def test_huber_bearing_factor_bounds_a_misread_marker():
         expected = 0.5 * r ** 2 if r <= k else k * r - 0.5 * k ** 2
         assert robust == pytest.approx(expected, rel=1e-6)
     assert robust < 0.02 * plain                       # 3 rad: r ~ 200 sigma, 1.3 %
+
+
+@functools.lru_cache(maxsize=None)
+def noisy(name="corridor_snake", duration=30.0, seed=0):
+    cfg = suite_cfg(name, duration=duration)
+    sim = Simulator(cfg, seed=seed)
+    ticks = sim.run()
+    return cfg, ticks, np.array([t.truth.pose for t in ticks])
+
+
+def our_init(cfg):
+    """The BCD-MHE's landmark initialisation prior for this scenario, as ``entry_prior``."""
+    from bcmhe_ros.core.landmark_init import initialise_landmarks
+    from bcmhe_ros.eval.evaluation import settings_for_scenario
+    st = settings_for_scenario(cfg)
+
+    def entry_prior(z, y):
+        mean, cov = initialise_landmarks(st, z, y[None])
+        return mean[0], cov[0]
+    return entry_prior
+
+
+@pytest.mark.parametrize("init", [False, True])
+def test_a_fixed_lag_longer_than_the_run_is_isam2(init):
+    """``lag_ticks`` past the run's length marginalises nothing: the same estimates as iSAM2
+    to 1e-12 (measured: bit-identical); a lag of 5 ticks marginalises and so differs."""
+    cfg, ticks, truth = noisy()
+    entry = our_init(cfg) if init else None
+    full = gp.run_isam2(ticks, cfg, use_wheels=True, entry_prior=entry, cov_every=50)
+    long = gp.run_isam2(ticks, cfg, use_wheels=True, entry_prior=entry, cov_every=50,
+                        lag_ticks=len(ticks) + 10)
+    short = gp.run_isam2(ticks, cfg, use_wheels=True, entry_prior=entry, lag_ticks=5)
+    assert full["n_mapped"] > 10 and long["n_mapped"] == full["n_mapped"]
+    np.testing.assert_allclose(long["poses"], full["poses"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(long["smoothed_poses"], full["smoothed_poses"], rtol=0, atol=1e-12)
+    for k, P in full["pose_covariances"].items():
+        np.testing.assert_allclose(long["pose_covariances"][k], P, rtol=1e-9, atol=1e-15)
+    assert np.abs(short["poses"] - full["poses"]).max() > 1e-4
+    # the causal estimate of the last tick is both methods' best: they never disagree wildly
+    assert np.linalg.norm(full["poses"][-1, :2] - truth[-1, :2]) < 0.2
+
+
+def test_the_fixed_lag_window_holds_the_last_n_plus_one_poses_and_every_landmark():
+    """``_Smoother`` with lag n: after the update of tick k, z_{k-n}..z_k are variables and
+    z_{k-n-1} is gone; a landmark added at tick 1 is still there at the end."""
+    params = gtsam.ISAM2Params()
+    sm = gp._Smoother(params, 3)
+    for k in range(10):
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            g.add(gp.prior_factor(gp.X(0), np.zeros(3)))
+        else:
+            g.add(gp.inertial_factor(gp.X(k - 1), gp.X(k), np.array([0.1, 0.0, 0.0]),
+                                     0.01 * np.eye(3)))
+        v.insert(gp.X(k), np.array([0.1 * k, 0.0, 0.0]))
+        new = []
+        if k == 1:
+            v.insert(gp.L(7), np.array([1.0, 1.0]))
+            g.add(gp.landmark_prior_factor(gp.L(7), np.array([1.0, 1.0]), 0.01 * np.eye(2)))
+            new = [7]
+        sm.update(k, g, v, new)
+        kept = {int(gtsam.Symbol(key).index()) for key in sm.isam.getLinearizationPoint().keys()
+                if gtsam.Symbol(key).chr() == ord("x")}
+        assert kept == set(range(max(0, k - 3), k + 1)), (k, kept)
+    assert np.allclose(sm.point2(gp.L(7)), [1.0, 1.0])
+    np.testing.assert_allclose(sm.vector(gp.X(9)), [0.9, 0.0, 0.0], atol=1e-9)
+
+
+def test_landmarks_enter_at_first_sighting_with_the_entry_prior():
+    """``entry_prior``: no gate (nothing held back), every landmark seen is mapped. On
+    noise-free data the prior at the nominal depth is wrong information counted once, so the
+    poses are near the truth but not exact (measured 1.6 cm at worst, against < 1 mm gated)."""
+    cfg, ticks, truth, tl = noise_free()
+    seen = {int(j) for t in ticks for j in t.bearings.ids}
+    r = gp.run_isam2(ticks, cfg, use_wheels=False, entry_prior=our_init(cfg))
+    g = gp.run_isam2(ticks, cfg, use_wheels=False)
+    assert r["n_mapped"] == len(seen) > g["n_mapped"] and r["n_never_mapped"] == 0
+    assert r["held_ticks_max"] == 0 and g["held_ticks_max"] > 0
+    assert 1e-3 < np.abs(r["poses"] - truth).max() < 0.03
+    # the map-frame variant: the same landmarks from the same priors, other estimates
+    m = gp.run_isam2(ticks, cfg, use_wheels=False, entry_prior=our_init(cfg), entry_frame="map")
+    assert m["n_mapped"] == r["n_mapped"] and np.abs(m["poses"] - r["poses"]).max() > 1e-6

@@ -85,7 +85,8 @@ def test_study_numbers_do_not_depend_on_jobs(tmp_path, capsys):
         assert suite.main(TINY + ["--jobs", jobs, "--out", str(tmp_path / jobs)]) == 0
     runs1, summary1 = read(tmp_path / "1")
     runs2, summary2 = read(tmp_path / "2")
-    methods = list(suite.METHODS) + [f"bcmhe:{p}" for p in suite.default_profiles()]
+    methods = [m for m in suite.DEFAULT_METHODS if m != "bcmhe"] + \
+        [f"bcmhe:{p}" for p in suite.default_profiles()]
     assert [(r["scenario"], r["seed"], r["method"]) for r in runs1] == \
         [(s, seed, m) for s in ("circle3", "corridor_snake") for seed in (0, 1) for m in methods]
     assert all(r["ok"] for r in runs1), [r["error"] for r in runs1 if not r["ok"]]
@@ -105,6 +106,28 @@ def test_study_numbers_do_not_depend_on_jobs(tmp_path, capsys):
         ["runs.jsonl", "summary.json", "summary.md"]             # temporary names renamed
     md = (tmp_path / "1" / "summary.md").read_text()
     assert "| circle3 | iSAM2 | 2 / 2 |" in md
+
+
+def test_the_fixed_lag_peers_take_our_horizon_and_a_long_one_is_isam2(tmp_path, capsys):
+    """fls_wheels / fls_wheels_init keep our ``horizon`` N of poses: with N past the run's 31
+    ticks (``--set horizon=40``) they give iSAM2's numbers exactly, with the default N = 20 they
+    marginalise and differ; *_init maps every landmark it saw at once (no gate)."""
+    methods = ["isam2_wheels", "isam2_wheels_init", "fls_wheels", "fls_wheels_init"]
+    argv = ["--scenarios", "corridor_snake", "--seeds", "1", "--duration", "3", "--jobs", "1",
+            "--cov-every", "10", "--methods"] + methods
+    assert suite.main(argv + ["--out", str(tmp_path / "n20")]) == 0
+    assert suite.main(argv + ["--set", "horizon=40", "--out", str(tmp_path / "n40")]) == 0
+    n20 = {r["method"]: r for r in read(tmp_path / "n20")[0]}
+    n40 = {r["method"]: r for r in read(tmp_path / "n40")[0]}
+    assert all(r["ok"] for r in list(n20.values()) + list(n40.values()))
+    keys = ("pos_rmse_m", "heading_rmse_rad", "landmark_err_m", "pose_nees_quarters")
+    for lag, full in (("fls_wheels", "isam2_wheels"), ("fls_wheels_init", "isam2_wheels_init")):
+        assert [n40[lag][k] for k in keys] == [n40[full][k] for k in keys]
+        assert n20[lag]["pos_rmse_m"] != n20[full]["pos_rmse_m"]
+        assert n20[full]["pos_rmse_m"] == n40[full]["pos_rmse_m"]
+    assert n20["isam2_wheels_init"]["extra"]["held_ticks_max"] == 0
+    assert n20["isam2_wheels"]["extra"]["held_ticks_max"] > 0
+    assert n20["isam2_wheels_init"]["n_landmarks"] > n20["isam2_wheels"]["n_landmarks"]
 
 
 def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path, monkeypatch, capsys):
