@@ -12,7 +12,8 @@ layout is fixed by its ``landmarks.seed``; seed i draws the measurement noise. T
 ``--first-seed`` .. ``--first-seed + --seeds - 1`` (default 0..3): a run of seed i is the same
 whichever study it is part of, so a study can be extended without rerunning it.
 
-Methods (``--methods``, default all but the ``*_init`` and fixed-lag peers), on exactly the same measurements of each (scenario, seed):
+Methods (``--methods``, default all but the ``*_init`` and fixed-lag peers), on exactly the
+same measurements of each (scenario, seed):
 
 * ``dr_inertial`` — inertial dead reckoning, z_0 + sum of the increments u_k;
 * ``dr_wheels`` — wheel dead reckoning through f_dis (``Models.f_dis_np``);
