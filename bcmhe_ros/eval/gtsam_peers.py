@@ -684,7 +684,7 @@ def landmark_prior_factor(kl, mean, cov):
 
 
 def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
-                     relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
+                     relinearize_threshold: float = 0.1, relinearize_skip: int = 10,
                      wheel_cov_floor: float = BAG_WHEEL_COV_FLOOR,
                      huber: Optional[float] = BAG_HUBER, cov_every: int = 0,
                      progress: Optional[Callable[[int, float], None]] = None) -> dict:
@@ -700,6 +700,9 @@ def run_isam2_wheels(stamps, W, frames, settings, ranges=None, *,
     it (``birth_factor``), so no parallax gate is needed and both see the same information. The bearing gates of the estimator (field of view, then
     ``bearing_offset``) are applied alike. ``huber``: each bearing its own factor with that
     Huber kernel (None: the plain Gaussian bearings, one stacked factor per tick).
+    ``relinearize_threshold`` / ``relinearize_skip``: GTSAM's own ``ISAM2Params`` defaults
+    (0.1, 10); with the suite's 0.05 / 1 (``run_isam2``) robots 4 and 5 of MRCLAM slowed to
+    about a tick a minute after 7,000-8,000 ticks and never finished.
     ``progress(k, seconds of tick k)`` is called after each tick. ``cov_every`` n > 0: the
     marginal covariance of z_k right after the update at k, for k % n == 0 (outside tick_s).
     Returns poses (K+1, 3) causal, tick_s (K+1,), landmarks {id: (2,)} after the last update,

@@ -36,8 +36,9 @@ estimator holds them). It draws one figure per robot
 estimated landmarks), keeps each robot's row in ``<out>/mrclam_r<r>.json`` as it finishes,
 and prints the table (also ``<out>/mrclam_table.md``). With ``--isam2`` it also runs GTSAM
 iSAM2 on the same measurements (``gtsam_peers.run_isam2_wheels``: wheel factors, bearings
-under a Huber kernel, each landmark entering with the estimator's own initialisation prior)
-and prints its table, with the ANEES of iSAM2's own pose covariance. With
+under a Huber kernel, each landmark entering with the estimator's own initialisation prior;
+``--isam2-relinearize THRESHOLD SKIP``, GTSAM's 0.1 10 by default) and prints its table, with
+the ANEES of iSAM2's own pose covariance. With
 ``--calibrate-each`` each robot's r_vis, q_odo and range noise come from ``calibrate`` on its
 own bag (its ground truth: calibration only, as a user calibrates their robot) instead of the
 params file.
@@ -67,6 +68,8 @@ from ..ros.parameters import ParameterError, build_settings, ros_literal
 OUTLIER_SIGMAS = 6.0
 ISAM2_COV_EVERY = 10
 """``score_isam2`` reads iSAM2's pose covariance every this many ticks (1 s)."""
+SEGMENT_S = 50.0
+"""[s] ``segment_errors``: the length of the stretches in which ours and iSAM2 are compared."""
 DELAY_NOTICE = 0.05
 """[s] ``calibrate`` suggests re-importing when the fitted command delay is at least this."""
 
@@ -215,14 +218,20 @@ def aligned_rmse(A: np.ndarray, T: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((a @ R.T - t) ** 2, axis=1))))
 
 
-def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> tuple:
-    """RMSE, heading RMSE, final landmark error, ANEES of the estimates; dead reckoning.
-    Returns (those numbers, (truth, estimate, dead reckoning) poses (n, 3) of the ticks with
-    truth, the true landmarks, the final estimated ones) for ``plot_robot``."""
+def estimated_poses(estimates_path: str) -> dict:
+    """{stamp: (pose (3,), covariance (3, 3))} of an estimates bag's ``/bcmhe/pose``."""
     est = {}
     for _topic, _t, msg, _l, _p in read_messages(estimates_path, [topics.ESTIMATE_POSE.name]):
         stamp, pose = conv.pose_from_msg(msg)
         est[stamp] = (pose, conv.pose_covariance_from_msg(msg))
+    return est
+
+
+def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> tuple:
+    """RMSE, heading RMSE, final landmark error, ANEES of the estimates; dead reckoning.
+    Returns (those numbers, (truth, estimate, dead reckoning) poses (n, 3) of the ticks with
+    truth, the true landmarks, the final estimated ones) for ``plot_robot``."""
+    est = estimated_poses(estimates_path)
     truth = bag_data['truth']
     paired = [t for t in sorted(est) if t in truth]
     E = np.array([est[t][0] for t in paired])
@@ -250,16 +259,51 @@ def score(estimates_path: str, bag_data: dict, settings: EstimatorSettings) -> t
             'dr_position_rmse_aligned_m': aligned_rmse(D + T, T)}, tracks
 
 
-def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
+def segment_errors(data: dict, ours: dict, peer: dict, seconds: float = SEGMENT_S) -> list:
+    """Where two estimates part: per ``seconds`` of the run from its first tick, the position
+    and heading RMSE of ``ours`` and ``peer`` ({stamp: (3,) pose}) over the ticks with truth
+    that both have, and the frames with at least one bearing. Rows [t_from, t_to [s], ours pos,
+    peer pos [m], ours heading, peer heading [rad], frames, ticks scored]; stretches with no
+    such tick left out."""
+    stamps, truth = data['stamps'], data['truth']
+    t0 = stamps[0]
+    width = int(round(seconds * 1e9))
+    err = {}
+    for t in stamps:
+        if t in truth and t in ours and t in peer:
+            e = np.array([np.asarray(ours[t], float) - truth[t],
+                          np.asarray(peer[t], float) - truth[t]])
+            e[:, 2] = wrap_angle(e[:, 2])
+            err.setdefault((t - t0) // width, []).append(e)
+    frames = {}
+    for t, (ids, _y) in data['frames'].items():
+        if len(ids):
+            frames[(t - t0) // width] = frames.get((t - t0) // width, 0) + 1
+    rows = []
+    for i in sorted(err):
+        E = np.array(err[i])                                   # (n, 2, 3)
+        pos = np.sqrt(np.mean(np.sum(E[:, :, :2] ** 2, axis=2), axis=0))
+        hdg = np.sqrt(np.mean(E[:, :, 2] ** 2, axis=0))
+        rows.append([i * seconds, (i + 1) * seconds, float(pos[0]), float(pos[1]),
+                     float(hdg[0]), float(hdg[1]), frames.get(i, 0), len(E)])
+    return rows
+
+
+def score_isam2(data: dict, settings: EstimatorSettings, relinearize_threshold: float = 0.1,
+                relinearize_skip: int = 10, ours: Optional[dict] = None) -> dict:
     """GTSAM iSAM2 on the same measurements of the bag (``gtsam_peers.run_isam2_wheels``),
     scored like ``score``: position / heading RMSE over the ticks with truth, final landmark
     error (mean over its mapped landmarks), per-tick wall time p50 / p99, and ANEES of its
     causal pose covariance (the marginal of z_k after the update at k, every ``ISAM2_COV_EVERY``
     ticks): iSAM2 keeps every cross-covariance, so its ANEES says how far the noise model itself
-    (R_vis, Q_odo) is from the data."""
+    (R_vis, Q_odo) is from the data. ``relinearize_threshold`` / ``relinearize_skip``: its
+    ``ISAM2Params`` (GTSAM's defaults; ``run_isam2_wheels``). ``ours`` ({stamp: pose}): also
+    ``isam2_segments``, the two compared per ``SEGMENT_S`` (``segment_errors``)."""
     from .gtsam_peers import run_isam2_wheels
     out = run_isam2_wheels(data['stamps'], data['W'], data['frames'], settings, data['ranges'],
-                           cov_every=ISAM2_COV_EVERY)
+                           cov_every=ISAM2_COV_EVERY,
+                           relinearize_threshold=relinearize_threshold,
+                           relinearize_skip=relinearize_skip)
     P = out['poses']
     idx = [k for k, t in enumerate(data['stamps'][:len(P)]) if t in data['truth']]
     T = np.array([data['truth'][data['stamps'][k]] for k in idx])
@@ -279,7 +323,10 @@ def score_isam2(data: dict, settings: EstimatorSettings) -> dict:
             'isam2_heading_rmse_rad': float(np.sqrt(np.mean(d[:, 2] ** 2))),
             'isam2_final_landmark_error_m': float(np.mean(lm)) if lm else float('nan'),
             'isam2_p50_ms': float(np.median(ms)), 'isam2_p99_ms': float(np.percentile(ms, 99)),
-            'isam2_ticks': len(P), 'isam2_failed': out['failed']}
+            'isam2_ticks': len(P), 'isam2_failed': out['failed'],
+            'isam2_relinearize': [float(relinearize_threshold), int(relinearize_skip)],
+            **({'isam2_segments': segment_errors(data, ours, dict(zip(data['stamps'], P)))}
+               if ours is not None else {})}
 
 
 def calibrated_overrides(bag: str, params_file: Optional[str]) -> list:
@@ -299,7 +346,8 @@ def calibrated_overrides(bag: str, params_file: Optional[str]) -> list:
 
 def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[str],
               overrides: Sequence[str], duration: float = 0.0, isam2: bool = False,
-              calibrate_each: bool = False, command_delay: Optional[float] = None) -> dict:
+              calibrate_each: bool = False, command_delay: Optional[float] = None,
+              isam2_relinearize: tuple = (0.1, 10)) -> dict:
     bag = os.path.join(out_dir, f'mrclam_r{robot}.mcap')
     report = import_mrclam(directory, robot, bag, duration=duration, command_delay=command_delay)
     print(format_report(report), file=sys.stderr)
@@ -316,7 +364,8 @@ def run_robot(directory: str, robot: int, out_dir: str, params_file: Optional[st
     data = read_bag(bag, settings)
     out, tracks = score(estimates, data, settings)
     if isam2:
-        out.update(score_isam2(data, settings))
+        ours = {stamp: pc[0] for stamp, pc in estimated_poses(estimates).items()}
+        out.update(score_isam2(data, settings, *isam2_relinearize, ours=ours))
     out.update(calibrated=calibrated)
     out.update(robot=robot, latency_p50_ms=result['latency_p50_ms'],
                latency_p99_ms=result['latency_p99_ms'], motion_links=result['motion_links'])
@@ -398,6 +447,15 @@ def format_table(rows: list) -> str:
     return '\n'.join(lines)
 
 
+def _check_relinearize(values: Sequence[float]) -> None:
+    """``--isam2-relinearize THRESHOLD SKIP``: a positive finite threshold, an integer skip >= 1."""
+    threshold, skip = values
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ParameterError(f'--isam2-relinearize: THRESHOLD must be > 0, got {threshold:g}')
+    if not (np.isfinite(skip) and skip >= 1 and skip == int(skip)):
+        raise ParameterError(f'--isam2-relinearize: SKIP must be an integer >= 1, got {skip:g}')
+
+
 def _check_out(out: str) -> None:
     """Create ``out`` if needed and check that a file can be written in it (OSError if not)."""
     os.makedirs(out, exist_ok=True)
@@ -420,6 +478,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     run.add_argument('-p', '--param', action='append', default=[])
     run.add_argument('--isam2', action='store_true',
                      help='also run GTSAM iSAM2 on the same measurements (the peer)')
+    run.add_argument('--isam2-relinearize', type=float, nargs=2, default=[0.1, 10],
+                     metavar=('THRESHOLD', 'SKIP'),
+                     help="the peer's ISAM2Params relinearizeThreshold and relinearizeSkip "
+                          "(default GTSAM's own: 0.1 10)")
     run.add_argument('--calibrate-each', action='store_true',
                      help='calibrate r_vis, q_odo and the range noise on each robot against '
                           'ITS GROUND TRUTH first (calibration only), then run with them')
@@ -434,6 +496,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             for robot in args.robots:
                 robot_files(args.directory, robot)
             build_settings(args.params_file, None, args.param)
+            _check_relinearize(args.isam2_relinearize)
             _check_out(args.out)
     except (BagError, MrclamFormatError, ParameterError) as e:
         parser.exit(2, f'mrclam {args.command}: {e}\n')
@@ -463,7 +526,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                       f're-import with that much more --command-delay')
         return 0
     rows = [run_robot(args.directory, r, args.out, args.params_file, args.param,
-                      args.duration, args.isam2, args.calibrate_each, args.command_delay)
+                      args.duration, args.isam2, args.calibrate_each, args.command_delay,
+                      (args.isam2_relinearize[0], int(args.isam2_relinearize[1])))
             for r in args.robots]
     table = format_table(rows)
     with open(os.path.join(args.out, 'mrclam_table.md'), 'w') as f:

@@ -444,13 +444,38 @@ def test_isam2_peer_on_the_same_measurements(imported, estimates):
     bag, _rep = imported
     settings, _node = run_bag_settings(bag)
     data = mrclam.read_bag(str(bag), settings)
-    peer = mrclam.score_isam2(data, settings)
+    poses = {stamp: pc[0] for stamp, pc in mrclam.estimated_poses(str(estimates)).items()}
+    peer = mrclam.score_isam2(data, settings, ours=poses)
     ours, _tracks = mrclam.score(str(estimates), data, settings)
     print(f"iSAM2 {peer['isam2_position_rmse_m']:.3f} m (ANEES {peer['isam2_anees']:.1f}), "
           f"ours {ours['position_rmse_m']:.3f} m, dead reckoning {ours['dr_position_rmse_m']:.3f} m")
     assert peer['isam2_failed'] is None and peer['isam2_ticks'] == TICKS
+    assert peer['isam2_relinearize'] == [0.1, 10]          # GTSAM's own ISAM2Params defaults
+    # the stretches of 50 s add up to the whole run's RMSE, ours and iSAM2's
+    seg = np.array(peer['isam2_segments'])
+    assert seg[:, 7].sum() == ours['ticks']
+    for col, whole in ((2, ours['position_rmse_m']), (3, peer['isam2_position_rmse_m']),
+                       (4, ours['heading_rmse_rad']), (5, peer['isam2_heading_rmse_rad'])):
+        assert np.sqrt(np.sum(seg[:, col] ** 2 * seg[:, 7]) / seg[:, 7].sum()) == \
+            pytest.approx(whole, rel=1e-9)
     assert peer['isam2_position_rmse_m'] < 0.5 * ours['dr_position_rmse_m']
     assert ours['position_rmse_m'] < 1.5 * peer['isam2_position_rmse_m']
+
+
+@pytest.mark.parametrize('values, message', [
+    (['0', '10'], '--isam2-relinearize: THRESHOLD must be > 0, got 0'),
+    (['nan', '10'], '--isam2-relinearize: THRESHOLD must be > 0, got nan'),
+    (['0.1', '0'], '--isam2-relinearize: SKIP must be an integer >= 1, got 0'),
+    (['0.1', '2.5'], '--isam2-relinearize: SKIP must be an integer >= 1, got 2.5')])
+def test_a_bad_relinearisation_policy_is_one_line_before_any_work(tmp_path, capsys, values,
+                                                                   message):
+    out = tmp_path / 'run'
+    with pytest.raises(SystemExit) as stop:
+        mrclam.main(['run', str(FIXTURE), '--robots', '3', '--out', str(out), '--isam2',
+                     '--isam2-relinearize', *values])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == f'mrclam run: {message}\n'
+    assert not out.exists()                              # stopped before any work
 
 
 def test_replay_into_estimator_node_equals_run_bag(imported, estimates, context, tmp_path):

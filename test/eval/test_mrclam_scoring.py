@@ -1,6 +1,8 @@
 """``eval.mrclam.aligned_rmse``: the position error left after the best rigid 2-D motion of
-the whole track (the gauge taken out), checked on tracks whose answer is known."""
+the whole track (the gauge taken out), checked on tracks whose answer is known;
+``segment_errors``: two estimates compared stretch by stretch."""
 import numpy as np
+import pytest
 
 from bcmhe_ros.eval.mrclam import aligned_rmse
 
@@ -57,3 +59,28 @@ def test_fit_command_delay_finds_a_known_delay():
     assert fit['command_delay'] == 0.15
     assert abs(fit['turn_gain'] - 0.92) < 1e-9 and fit['turn_residual'] < 1e-9
     assert fit['turn_residual_at_zero'] > 0.01
+
+
+def test_segment_errors_compare_two_estimates_stretch_by_stretch():
+    """``segment_errors``: per stretch of the run, each estimate's position / heading RMSE
+    against the truth over the ticks both have, and the frames with a bearing."""
+    from bcmhe_ros.eval.mrclam import segment_errors
+    s = 10 ** 9
+    stamps = [k * s // 2 for k in range(8)]                      # 0, 0.5, ..., 3.5 s
+    truth = {t: np.array([0.1 * k, 0.0, 3.1]) for k, t in enumerate(stamps)}
+    ours = {t: truth[t] + [0.3, 0.4, 0.0] for t in stamps}      # 0.5 m off, heading exact
+    peer = {t: truth[t] + [0.0, 0.0, 0.2] for t in stamps[:6]}  # no estimate after 2.5 s
+    peer[stamps[0]] = truth[stamps[0]] + [0.0, 0.0, 6.2832 - 0.2]  # -0.2 rad, wrapped
+    del truth[stamps[1]]                                        # a tick without truth
+    frames = {stamps[0]: (np.array([3]), np.zeros((1, 2))),
+              stamps[3]: (np.array([], int), np.zeros((0, 2))),  # an empty frame
+              stamps[4]: (np.array([1, 2]), np.zeros((2, 2)))}
+    rows = segment_errors({'stamps': stamps, 'truth': truth, 'frames': frames}, ours, peer,
+                          seconds=2.0)
+    assert len(rows) == 2                                       # [0, 2) and [2, 4)
+    (a0, b0, o0, p0, oh0, ph0, f0, n0), (a1, b1, o1, p1, oh1, ph1, f1, n1) = rows
+    assert (a0, b0, a1, b1) == (0.0, 2.0, 2.0, 4.0)
+    assert o0 == pytest.approx(0.5) and p0 == pytest.approx(0.0, abs=1e-12)
+    assert oh0 == pytest.approx(0.0) and ph0 == pytest.approx(0.2, abs=1e-4)
+    assert o1 == pytest.approx(0.5) and ph1 == pytest.approx(0.2)
+    assert (f0, f1) == (1, 1) and (n0, n1) == (3, 2)
