@@ -28,6 +28,8 @@ bcmhe_estimator:
     window_iterations: 2               # Gauss-Newton iterations of the window problem per tick (anchored, batch)
     window_tolerance: 0.001            # stop the iterations once a step's predicted cost decrease is below this (anchored)
     reentry_inflation: 3.0             # >= 1, on top of conditional_inflation, on the conditional of a landmark seen again after leaving the window
+    reentry_drift: "shared"            # 'shared' (every re-entering landmark's old anchor displaced alike) | 'rigid' (the old map turns about the anchors' centroid)
+    reentry_drift_gap: 0               # [visual ticks] old anchors further apart get separate drifts (at most 4); 0 = one drift
     bearing_gate: 0.0                  # Mahalanobis gate (2 dof) on bearings of known landmarks; 0.0 = off
     conditional_inflation: 1.5         # >= 1, on each landmark's conditional given the newest pose (README)
     arrival_frame: "anchor"            # 'anchor' (conditionals move with their anchor pose) | 'map' (linear, earlier rounds)

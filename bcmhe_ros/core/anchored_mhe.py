@@ -58,6 +58,9 @@ still (no lateral variance without motion), which would give the link infinite i
 CROSS_SHRINK = 0.95
 """The random-walk cross-covariance of a re-entered landmark's drift and the window-start pose
 is shrunk by this factor: at full correlation their joint covariance is singular."""
+MAX_DRIFTS = 4
+"""At most this many drift states per window (``reentry_drift_gap``): each is one more 3-dof
+slot of the window problem."""
 STEP_HALVINGS = 3
 """A Gauss-Newton step that raises the window cost is halved up to this many times."""
 
@@ -82,6 +85,57 @@ def _blocks(H, offset: int = 0):
         H[:, 3 * offset:] if offset >= 0 else H[-3 * offset:, :],
         shape=(n3 // 3 - abs(offset), 3, 3), strides=(3 * (n3 + 1) * e, n3 * e, e),
         writeable=True)
+
+
+def drift_groups(ticks: np.ndarray, gap: int) -> np.ndarray:
+    """Group index (0 = oldest) of each re-entering landmark from its old anchor's tick: the
+    sorted distinct ticks are split where consecutive ones lie more than ``gap`` apart, at the
+    MAX_DRIFTS - 1 largest such gaps at most (ties: the older gap first); gap 0 = one group."""
+    if gap <= 0 or ticks.size == 0:
+        return np.zeros(ticks.size, dtype=np.int64)
+    u = np.unique(ticks)
+    d = np.diff(u)
+    cut = np.flatnonzero(d > gap)
+    if cut.size > MAX_DRIFTS - 1:
+        order = np.argsort(-d[cut], kind="stable")[:MAX_DRIFTS - 1]
+        cut = np.sort(cut[order])
+    edges = u[cut + 1]                                  # the first tick of each later group
+    return np.searchsorted(edges, ticks, side="right").astype(np.int64)
+
+
+def chain_covariance(P: list) -> np.ndarray:
+    """Joint covariance of poses ordered in time (oldest first) whose errors form a Gauss-Markov
+    chain: each consecutive pair has the random-walk cross-covariance CROSS_SHRINK x
+    ``cross_covariance``, farther pairs follow through the chain (A_i = C_i P_i^-1), so the
+    joint is positive definite whenever each pair's is. With two poses it is the pair's."""
+    n = len(P)
+    J = np.zeros((3 * n, 3 * n))
+    for i, Pi in enumerate(P):
+        J[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Pi
+    for i in range(n - 1):
+        Ci = (CROSS_SHRINK * cross_covariance(P[i], P[i + 1])).T      # Cov(n_i+1, n_i)
+        Ai = Ci @ np.linalg.inv(P[i])
+        for j in range(i + 1):                                        # Cov(n_i+1, n_j)
+            blk = Ci if j == i else Ai @ J[3 * i:3 * i + 3, 3 * j:3 * j + 3]
+            J[3 * i + 3:3 * i + 6, 3 * j:3 * j + 3] = blk
+            J[3 * j:3 * j + 3, 3 * i + 3:3 * i + 6] = blk.T
+    return _sym(J)
+
+
+def rigid_drift(G, anchors):
+    """Re-expresses the conditionals of re-entering landmarks, l = l0 + G (zeta_a - z_hat_a),
+    on a drift eta that moves the old map rigidly about the centroid c of their anchors:
+    zeta_a - z_hat_a = T_a eta with T_a = [[I, J (x_a - c)], [0, 1]] (J the 90-degree
+    rotation), so the loadings become G T_a. In the anchor frame (``prior_residual``) the frame
+    point moves to c: R(-eta_theta) (l - c - eta_xy) - (l0 - c) equals the anchor's own form
+    under that rigid motion, exactly. Returns (G T, frames) for (n, 2, 3) G, (n, 3) anchors."""
+    c = anchors[:, :2].mean(axis=0)
+    T = np.broadcast_to(np.eye(3), (len(G), 3, 3)).copy()
+    T[:, 0, 2] = -(anchors[:, 1] - c[1])
+    T[:, 1, 2] = anchors[:, 0] - c[0]
+    frames = anchors.copy()
+    frames[:, :2] = c
+    return G @ T, frames
 
 
 def _sqrt_info(cov):
@@ -118,7 +172,9 @@ class AnchoredMhe:
         self.models = Models(s.robot, s.dt_odo, s.m, s.compile_functions)
         self.N = s.horizon
         self.anchor_frame = s.arrival_frame == "anchor"
-        self.blocks = LandmarkBlocks(self.N + 3, s.workers, s.compile_functions,
+        # the window's N + 1 states, the common factor f and the drift slots
+        drifts = MAX_DRIFTS if s.reentry_drift_gap > 0 else 1
+        self.blocks = LandmarkBlocks(self.N + 2 + drifts, s.workers, s.compile_functions,
                                      self.anchor_frame)
         self._landmark_time = 0.0                # per tick: seconds in the per-landmark work
         self.priors_gated = 0                     # conditionals down-weighted (prior_gate)
@@ -323,7 +379,7 @@ class AnchoredMhe:
             attached = hit
         factor = bool(attached.any())
         slot_f = w if factor else None
-        slot_d = w + factor                                # the drift's column, if any
+        slot_d = w + factor                                # the first drift's column, if any
         born = self.map.born[rows]
         young = ~attached & (born > k0)                    # anchored to the pose first seen from
         a[young] = born[young] - k0
@@ -343,10 +399,20 @@ class AnchoredMhe:
                 l0[keep], G[keep], za[keep], a[keep] = prior["l"][~none], prior["G"][~none], \
                     0.0, slot_d
                 p0[keep] = prior["z"][~none]                # the old anchor's estimate
+                grp = drift_groups(prior["tick"][~none], s.reentry_drift_gap)
+                n_d = int(grp.max()) + 1
+                slots = slot_d + np.arange(n_d)
+                a[keep] = slots[grp]
+                if s.reentry_drift == "rigid":
+                    for g in range(n_d):
+                        sel = keep[grp == g]
+                        G[sel], p0[sel] = rigid_drift(G[sel], p0[sel])
                 C[keep] = s.reentry_inflation * prior["C"][~none]
-                P_d = _sym(prior["P"][~none].mean(axis=0))
-                drift = dict(mean=np.zeros(3), P=P_d,
-                             X=CROSS_SHRINK * cross_covariance(P_d, start.P))
+                P_g = [_sym(prior["P"][~none][grp == g].mean(axis=0)) for g in range(n_d)]
+                # (drifts oldest first, then the window start): one chain of errors
+                J = chain_covariance(P_g + [start.P])
+                order = np.r_[3 * n_d:3 * n_d + 3, 0:3 * n_d]
+                drift = dict(slots=slots, J=J[np.ix_(order, order)])
             if none.any():
                 r = rows[old][none]
                 ii = idx[none]
@@ -354,9 +420,10 @@ class AnchoredMhe:
                 Gb = self._birth_G[r]
                 l0[ii], G[ii], za[ii] = self.map.initial_means[r], Gb, start.z
                 C[ii] = self.map.initial_covariances[r] + Gb @ walk @ np.swapaxes(Gb, 1, 2)
-        reentered = a == slot_d if drift is not None else np.zeros(L, dtype=bool)
+        n_drift = 0 if drift is None else drift["slots"].size
+        reentered = a >= slot_d if drift is not None else np.zeros(L, dtype=bool)
         p0[~reentered] = za[~reentered]
-        wd = w + factor + (drift is not None)
+        wd = w + factor + n_drift
         Yw = np.concatenate([Yw, np.zeros((L, wd - w, 2))], axis=1)
         Aw = np.concatenate([Aw, np.zeros((L, wd - w))], axis=1)
         E, Fw = np.zeros((L, wd)), np.zeros((L, wd))
@@ -369,8 +436,7 @@ class AnchoredMhe:
         cross = [(0, slot_f, _sandwich_sum(G[attached], Ci[attached], B[attached]))] if factor else []
         return dict(rows=rows, Y=Yw, A=Aw, E=E, l0=l0, G=G, SC=SC, za=za, p0=p0, cross=cross,
                     attached=attached, Ci=Ci,
-                    drift=drift, F=Fw, B=B, factors=[slot_f] if factor else [],
-                    eta=slot_d if drift is not None else None)
+                    drift=drift, F=Fw, B=B, factors=[slot_f] if factor else [])
 
     # -- the window problem -------------------------------------------------------------------
     def _motion_terms(self, win, problem) -> dict:
@@ -378,17 +444,18 @@ class AnchoredMhe:
         information and mean, the inertial links (linear: their Hessian is fixed) and the wheel
         speeds of the wheel links."""
         w = len(win)
-        drift, eta, factors = problem["drift"], problem["eta"], problem["factors"]
-        nz = w + len(factors) + (drift is not None)
+        drift, factors = problem["drift"], problem["factors"]
+        nz = w + len(factors) + (0 if drift is None else drift["slots"].size)
         H = np.zeros((3 * nz, 3 * nz))
         start = win[0]
         if drift is None:
             I0 = _sym(np.linalg.inv(start.P))
             sl, m0 = np.arange(3), start.z
         else:
-            J = np.block([[start.P, drift["X"].T], [drift["X"], drift["P"]]])
-            I0 = _sym(np.linalg.inv(_sym(J)))
-            sl, m0 = np.r_[0:3, 3 * eta:3 * eta + 3], np.concatenate([start.z, drift["mean"]])
+            I0 = _sym(np.linalg.inv(drift["J"]))         # (zeta_0, drifts): joint prior
+            sl = np.concatenate([np.arange(3)] + [np.arange(3 * e, 3 * e + 3)
+                                                  for e in drift["slots"]])
+            m0 = np.concatenate([start.z, np.zeros(3 * drift["slots"].size)])
         H[np.ix_(sl, sl)] += I0
         for i in factors:                                  # f ~ N(0, I), independent
             H[3 * i:3 * i + 3, 3 * i:3 * i + 3] += np.eye(3)
@@ -408,7 +475,7 @@ class AnchoredMhe:
         return terms
 
     def _motion(self, terms, Z):
-        """Pose prior at the window start (jointly with the shared drift eta of re-entered
+        """Pose prior at the window start (jointly with the drifts eta of re-entered
         landmarks, if any) and the motion links: H, g, cost over Z = (window states, eta)."""
         s = self.settings
         nz = Z.shape[0]
@@ -471,11 +538,10 @@ class AnchoredMhe:
         """Gauss-Newton over (window states, window landmarks), landmarks eliminated by their
         Schur complements; returns the solution and the linearisation at it."""
         s = self.settings
-        extra = len(problem["factors"]) + (problem["drift"] is not None)
+        drift = problem["drift"]
+        extra = len(problem["factors"]) + (0 if drift is None else drift["slots"].size)
         Z = np.stack([self._warm.get(r.k, r.z) for r in win[:-1]] + [win[-1].z]
-                     + [np.zeros(3)] * extra)
-        if problem["drift"] is not None:
-            Z[problem["eta"]] = problem["drift"]["mean"]
+                     + [np.zeros(3)] * extra)               # the drifts' prior mean is 0
         L = self.map.means[problem["rows"]].copy()
         if s.prior_gate > 0 and L.shape[0]:
             self._robust_priors(problem, Z, L, s.prior_gate)

@@ -108,6 +108,17 @@ class EstimatorSettings:
              "leaving the window re-enters with, on top of conditional_inflation (its "
              "correlations with the rest of the old map are not kept; README).", low=1.0,
         strict=False)
+    reentry_drift: str = setting(
+        "shared", "anchored: how the old anchors of the landmarks re-entering the window may "
+                  "deviate from their estimates: 'rigid' (one SE(2) motion of the old map about "
+                  "the anchors' centroid: an old heading error moves far anchors more) | "
+                  "'shared' (every old anchor displaced by the same 3-vector).",
+        choices=("rigid", "shared"))
+    reentry_drift_gap: int = setting(
+        0, "anchored: re-entering landmarks whose old anchors lie more than this many visual "
+           "ticks apart get separate drift states (at most 4, split at the largest gaps), "
+           "correlated as a random walk in time; 0 = one drift shared by all re-entering "
+           "landmarks of the tick.", low=0, strict=False)
     bearing_gate: float = setting(
         0.0, "anchored: Mahalanobis gate on the bearings of known landmarks: a bearing whose "
              "squared innovation distance (2 dof; innovation covariance from the predicted pose, "

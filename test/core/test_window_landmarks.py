@@ -177,3 +177,43 @@ def test_anchor_frame_prior_ignores_a_rigid_motion_of_anchor_and_landmark():
                     for e in np.eye(3)], 1) for frame in (True, False)]
     np.testing.assert_allclose(Ja[0], -G, atol=1e-8)
     np.testing.assert_allclose(Ja[1], -G, atol=1e-8)
+
+
+def test_rigid_drift_is_the_old_maps_exact_rigid_motion_in_the_anchor_frame():
+    """``reentry_drift: rigid``: re-entering landmarks of anchors spread over 4 m, one drift eta
+    (turn and shift of the old map about the anchors' centroid c). Each re-expressed
+    conditional equals, in the anchor frame and exactly (not only to first order), its own
+    anchor-frame residual with that anchor moved rigidly with the map, x_a' = c + R(eta_theta)
+    (x_a - c) + eta_xy; in the map frame it is linear with loadings G T_a. The shared drift
+    moves every anchor by eta itself, which a far anchor's true motion is not."""
+    from bcmhe_ros.core.anchored_mhe import rigid_drift
+    from bcmhe_ros.core.window_landmarks import prior_residual
+    rng = np.random.default_rng(11)
+    anchors = np.column_stack([rng.uniform(-2, 2, 5), rng.uniform(-2, 2, 5),
+                               rng.uniform(-3, 3, 5)])
+    l0 = anchors[:, :2] + rng.uniform(-2, 2, (5, 2))
+    G = rng.normal(0, 0.5, (5, 2, 3))
+    B, f = rng.normal(0, 0.05, (5, 2, 3)), rng.normal(0, 1.0, 3)
+    GT, frames = rigid_drift(G, anchors)
+    c = anchors[:, :2].mean(axis=0)
+    np.testing.assert_allclose(frames[:, :2], np.broadcast_to(c, (5, 2)), atol=0)
+    np.testing.assert_array_equal(frames[:, 2], anchors[:, 2])
+    eta = np.array([0.15, -0.2, 0.25])                     # far from linear: 0.25 rad
+    zero = np.zeros(3)
+    for j in range(5):
+        l = l0[j] + rng.normal(0, 0.4, 2)
+        moved = c + rot(eta[2]) @ (anchors[j, :2] - c) + eta[:2]
+        T = np.eye(3)
+        T[0, 2], T[1, 2] = -(anchors[j, 1] - c[1]), anchors[j, 0] - c[0]
+        np.testing.assert_allclose(GT[j], G[j] @ T, atol=1e-15)
+        # the anchor's own anchor-frame residual, the anchor moved rigidly with the map
+        Gr = np.array([[1, 0, -(l0[j, 1] - anchors[j, 1])], [0, 1, l0[j, 0] - anchors[j, 0]]])
+        own = rot(-eta[2]) @ (l - moved) - (l0[j] - anchors[j, :2]) - (G[j] - Gr) @ (T @ eta) \
+            - B[j] @ f
+        new = prior_residual(l, eta, l0[j], GT[j], zero, B[j], f, frames[j], True)
+        np.testing.assert_allclose(new, own, atol=1e-12)
+        lin = prior_residual(l, eta, l0[j], GT[j], zero, B[j], f, frames[j], False)
+        np.testing.assert_allclose(lin, l - l0[j] - G[j] @ T @ eta - B[j] @ f, atol=1e-12)
+        if np.linalg.norm(anchors[j, :2] - c) > 0.5:        # the shared drift differs there
+            shared = prior_residual(l, eta, l0[j], G[j], zero, B[j], f, anchors[j], True)
+            assert np.linalg.norm(shared - own) > 1e-3
