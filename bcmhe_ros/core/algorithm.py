@@ -32,12 +32,12 @@ import numpy as np
 from . import gil_free
 from .arrival_cost import ArrivalCost
 from .batched import inv2_lu
+from .engine import Engine
 from .estimate import TickEstimate
-from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
+from .landmark_init import initialise_landmarks, ranges_of
 from .landmark_map import LandmarkMap
 from .landmark_subproblem import LandmarkStage
 from .layout_kernels import LandmarkSources, frame_row
-from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .state_subproblem import StateStage
@@ -56,7 +56,7 @@ class _Frame:
     row: Optional[np.ndarray] = None   # its frame-table row for the C layouts (or None)
 
 
-class Algorithm1:
+class Algorithm1(Engine):
     """The distributed block-coordinate MHE of the paper (Algorithm 1, block-diagonal EKF
     arrival cost), as written; selected by ``method: bcd`` (profiles ``paper``, ``consistent``)."""
 
@@ -92,22 +92,12 @@ class Algorithm1:
         return self.map.union([r.seen for r in self.window] + [self.map.known_rows(ids)])
 
     # -- public -------------------------------------------------------------------------------
-    @property
-    def started(self) -> bool:
-        return self.k >= 0
-
-    @property
-    def n_landmarks(self) -> int:
-        return len(self.map)
-
     def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known), y_0 initialises and refines the first landmarks."""
-        if self.started:
-            raise RuntimeError("start called twice")
+        self._check_start()
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         z0 = np.asarray(s.initial_pose, float)
         P0 = np.diag(s.initial_pose_variance)
         timing = {}
@@ -130,23 +120,13 @@ class Algorithm1:
         wheel_speeds: (m, 2) [right, left] rad/s sampled at t_{k-1,i}, i = 0..m-1;
         inertial: (3,) u_{k-1}; ids (M,), bearings (M, 2): y_k in the body frame.
         """
-        if not self.started:
-            raise RuntimeError("step before start")
-        W = np.asarray(wheel_speeds, float)
-        if W.shape != (self.settings.m, 2):
-            raise ValueError(f"wheel_speeds must be ({self.settings.m}, 2), got {W.shape}")
-        u = np.asarray(inertial, float).reshape(-1)
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"inertial increment must be 3 finite numbers, got {inertial!r}")
-        if not np.all(np.isfinite(W)):
-            raise ValueError("wheel_speeds contain non-finite values")
+        W, u = self._checked_motion(wheel_speeds, inertial)
         prev = self.window[-1]
         t0 = time.perf_counter()
         self._pool.wake()                 # threads spinning by the first parallel stage
         z_plus, P_plus = self.arrival.predict(prev.z_hat, prev.P_zz, W)
         k = self.k + 1
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         timing = {}
         frame, l_before = self._admit_new_landmarks(k, z_plus, ids, Y)
         # Pi_k's corrections read only l_hat_k and the landmarks' Pi_jj, not the state
@@ -161,27 +141,14 @@ class Algorithm1:
         timing["arrival_cost"] = time.perf_counter() - t3
         return self._push_window(k, int(stamp_ns), frame, z_hat, P_zz, u, timing, t0)
 
-    def odometry_increment(self, wheel_speeds) -> np.ndarray:
-        """f_dis(z_hat_{k-1}, omega_{k-1,0:m-1}) - z_hat_{k-1}: the increment the wheels
-        predict over the next period, from the latest estimate (a stand-in for a lost u_{k-1})."""
-        z = self.window[-1].z_hat
-        return self.models.f_dis_np(z, np.asarray(wheel_speeds, float)) - z
-
-    def estimate(self) -> Optional[TickEstimate]:
-        """The estimate of the last tick (None before ``start``)."""
-        return self._last
+    def _latest_pose(self) -> np.ndarray:
+        return self.window[-1].z_hat
 
     def close(self):
         self.landmark_stage.close()
         self.state_stage.close()
         self.arrival.close()
         self._pool.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     # -- the steps of a tick ------------------------------------------------------------------
     def _admit_new_landmarks(self, k, z_plus, ids, Y):

@@ -44,10 +44,10 @@ import scipy.linalg
 
 from .batched import inv2, left2, outer2, right, sqrtm_psd2, sym_positive_part2
 from .conditional_prior import Attachments, cross_covariance
+from .engine import Engine
 from .estimate import TickEstimate
-from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
+from .landmark_init import initialise_landmarks, ranges_of
 from .landmark_map import LandmarkMap
-from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .window_landmarks import LandmarkBlocks
@@ -163,7 +163,7 @@ class WindowRecord:
     att_B: np.ndarray = None         # (n, 2, 3) loadings on f_k, the common factor of tick k
 
 
-class AnchoredMhe:
+class AnchoredMhe(Engine):
     """The anchored MHE; same API as the paper's ``core.algorithm.Algorithm1``."""
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
@@ -192,22 +192,12 @@ class AnchoredMhe:
         self.k = -1
 
     # -- public -------------------------------------------------------------------------------
-    @property
-    def started(self) -> bool:
-        return self.k >= 0
-
-    @property
-    def n_landmarks(self) -> int:
-        return len(self.map)
-
     def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: the known pose z_0; y_0 initialises the first landmarks."""
-        if self.started:
-            raise RuntimeError("start called twice")
+        self._check_start()
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         z0 = np.asarray(s.initial_pose, float)
         return self._tick(0, int(stamp_ns), z0, np.diag(s.initial_pose_variance), None, None,
                           ids, Y, t0)
@@ -216,25 +206,13 @@ class AnchoredMhe:
              ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1 (arguments as ``Algorithm1.step``); ``inertial`` may be
         None when ``motion_links`` does not use it."""
-        if not self.started:
-            raise RuntimeError("step before start")
         s = self.settings
-        W = np.asarray(wheel_speeds, float)
-        if W.shape != (s.m, 2):
-            raise ValueError(f"wheel_speeds must be ({s.m}, 2), got {W.shape}")
-        if not np.all(np.isfinite(W)):
-            raise ValueError("wheel_speeds contain non-finite values")
-        u = None
-        if inertial is not None:
-            u = np.asarray(inertial, float).reshape(-1)
-            if u.shape != (3,) or not np.all(np.isfinite(u)):
-                raise ValueError(f"inertial increment must be 3 finite numbers, got {inertial!r}")
+        W, u = self._checked_motion(wheel_speeds, inertial, inertial_optional=True)
         if u is None and "inertial" in self.links and "wheels" not in self.links:
             raise ValueError("motion_links 'inertial' needs the inertial increment")
         t0 = time.perf_counter()
         self.blocks.wake()                # threads spinning by the first parallel block
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         prev = self.window[-1].z
         z_plus = prev + u if (u is not None and "wheels" not in self.links) \
             else self.models.f_dis_np(prev, W)
@@ -270,22 +248,11 @@ class AnchoredMhe:
         keep[np.flatnonzero(known)[d2 > s.bearing_gate]] = False
         return keep
 
-    def odometry_increment(self, wheel_speeds) -> np.ndarray:
-        """f_dis(z_hat_{k-1}, omega) - z_hat_{k-1} (a stand-in for a lost u_{k-1})."""
-        z = self.window[-1].z
-        return self.models.f_dis_np(z, np.asarray(wheel_speeds, float)) - z
-
-    def estimate(self) -> Optional[TickEstimate]:
-        return self._last
+    def _latest_pose(self) -> np.ndarray:
+        return self.window[-1].z
 
     def close(self):
         self.blocks.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     # -- one tick -----------------------------------------------------------------------------
     def _tick(self, k, stamp_ns, z_plus, P0, u, W, ids, Y, t0, gated=None):

@@ -51,10 +51,10 @@ from typing import Optional
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
+from .engine import Engine
 from .estimate import TickEstimate
-from .landmark_init import initialise_landmarks, ranges_by_id, ranges_of
+from .landmark_init import initialise_landmarks, ranges_of
 from .landmark_map import LandmarkMap
-from .measurements import checked_frame
 from .models import Models
 from .settings import EstimatorSettings
 from .window import TickRecord, Window
@@ -76,7 +76,7 @@ class BatchRecord(TickRecord):
     Pi: Optional[np.ndarray] = None
 
 
-class BatchMhe:
+class BatchMhe(Engine):
     """The paper's batch MHE (P_k,ba) with the full joint EKF arrival cost."""
 
     def __init__(self, settings: Optional[EstimatorSettings] = None):
@@ -94,23 +94,13 @@ class BatchMhe:
         self.k = -1
 
     # -- public ---------------------------------------------------------------------------------
-    @property
-    def started(self) -> bool:
-        return self.k >= 0
-
-    @property
-    def n_landmarks(self) -> int:
-        return len(self.map)
-
     def start(self, stamp_ns: int, ids, bearings, ranges=None) -> TickEstimate:
         """Tick 0: z_hat_0 = z_0 (known); y_0 initialises the first landmarks, which are then
         solved over the one-state window and corrected in the EKF."""
-        if self.started:
-            raise RuntimeError("start called twice")
+        self._check_start()
         s = self.settings
         t0 = time.perf_counter()
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         z0 = np.asarray(s.initial_pose, float)
         Pi = np.diag(np.asarray(s.initial_pose_variance, float))
         rows, new, Pi = self._admit(0, z0, ids, Y, Pi)
@@ -128,23 +118,13 @@ class BatchMhe:
              ranges=None) -> TickEstimate:
         """Visual tick k = previous + 1: wheel_speeds (m, 2) [right, left] rad/s at t_{k-1,i};
         inertial (3,) u_{k-1} (map frame); ids (M,), bearings (M, 2) y_k (body frame)."""
-        if not self.started:
-            raise RuntimeError("step before start")
         s = self.settings
-        W = np.asarray(wheel_speeds, float)
-        if W.shape != (s.m, 2):
-            raise ValueError(f"wheel_speeds must be ({s.m}, 2), got {W.shape}")
-        if not np.all(np.isfinite(W)):
-            raise ValueError("wheel_speeds contain non-finite values")
-        u = np.asarray(inertial, float).reshape(-1)
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"inertial increment must be 3 finite numbers, got {inertial!r}")
+        W, u = self._checked_motion(wheel_speeds, inertial)
         t0 = time.perf_counter()
         prev = self.window[-1]
         z_plus, Pi_plus = self._predict(prev.z_hat, self._Pi, W)
         k = self.k + 1
-        ids, Y = checked_frame(ids, bearings)
-        self._ranges = ranges_by_id(ids, ranges)
+        ids, Y = self._checked_frame(ids, bearings, ranges)
         rows, new, Pi_plus = self._admit(k, z_plus, ids, Y, Pi_plus)
         l_before = self.map.means[rows].copy()
         timing = {"bookkeeping": time.perf_counter() - t0}
@@ -158,22 +138,8 @@ class BatchMhe:
         timing["arrival_cost"] = time.perf_counter() - t2
         return self._push(k, int(stamp_ns), Z[-1], Pi, u, rows, ids, Y, new, timing, t0)
 
-    def odometry_increment(self, wheel_speeds) -> np.ndarray:
-        """f_dis(z_hat_{k-1}, omega) - z_hat_{k-1}: what the wheels predict for u_{k-1}."""
-        z = self.window[-1].z_hat
-        return self.models.f_dis_np(z, np.asarray(wheel_speeds, float)) - z
-
-    def estimate(self) -> Optional[TickEstimate]:
-        return self._last
-
-    def close(self):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+    def _latest_pose(self) -> np.ndarray:
+        return self.window[-1].z_hat
 
     # -- the joint EKF (section III-B) ----------------------------------------------------------
     def _predict(self, z_hat, Pi, W):

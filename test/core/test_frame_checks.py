@@ -45,3 +45,41 @@ def test_the_norm_edge_is_np_linalg_norms():
         except ValueError:
             new = False
         assert new == old, y
+
+
+@pytest.mark.parametrize("method", ["anchored", "bcd", "batch"])
+def test_every_engine_checks_a_ticks_inputs_the_same_way(method):
+    """core.engine: the three engines share one set of input checks, raise before anything
+    changes, and predict u_{k-1} from the wheels with the same f_dis."""
+    from bcmhe_ros.core.estimator import METHODS
+    from bcmhe_ros.core.settings import EstimatorSettings
+
+    s = EstimatorSettings(method=method, horizon=5, motion_links="inertial")
+    eng = METHODS[method](s)
+    with pytest.raises(RuntimeError, match="step before start"):
+        eng.step(1, np.ones((s.m, 2)), [0.0, 0.0, 0.0], [], np.zeros((0, 2)))
+    assert eng.estimate() is None and not eng.started
+    eng.start(0, [1], [[1.0, 0.0]], ranges=[2.0])
+    assert eng.started and eng.n_landmarks == 1 and eng.estimate().k == 0
+    with pytest.raises(RuntimeError, match="start called twice"):
+        eng.start(0, [1], [[1.0, 0.0]])
+    W = np.full((s.m, 2), 3.0)
+    for bad_W, match in ((W[:3], r"wheel_speeds must be \(10, 2\), got \(3, 2\)"),
+                         (np.where(np.eye(s.m, 2) > 0, np.nan, W), "non-finite")):
+        with pytest.raises(ValueError, match=match):
+            eng.step(1, bad_W, [0.0, 0.0, 0.0], [1], [[1.0, 0.0]])
+    for bad_u in ([0.0, 0.0], [0.0, np.inf, 0.0]):
+        with pytest.raises(ValueError, match="inertial increment must be 3 finite numbers"):
+            eng.step(1, W, bad_u, [1], [[1.0, 0.0]])
+    # the anchored MHE takes None where its motion links need no u (the wheels alone)
+    with pytest.raises(ValueError, match="needs the inertial increment" if method == "anchored"
+                       else "inertial increment must be 3 finite numbers"):
+        eng.step(1, W, None, [1], [[1.0, 0.0]])
+    assert eng.k == 0 and eng.estimate().k == 0
+    du = eng.odometry_increment(W)
+    z0 = np.asarray(s.initial_pose, float)
+    np.testing.assert_array_equal(du, eng.models.f_dis_np(z0, W) - z0)
+    assert du[0] > 0 and abs(du[2]) < 1e-12          # equal wheels: straight ahead
+    e = eng.step(100_000_000, W, du, [1], [[1.0, 0.0]])
+    assert e.k == 1 and np.all(np.isfinite(e.pose))
+    eng.close()
