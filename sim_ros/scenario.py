@@ -328,6 +328,16 @@ def _config_dirs() -> list[Path]:
     return dirs
 
 
+def config_file(rel: str | Path) -> Path:
+    """``config/<rel>``: the installed share directory's if it has the file, else this
+    repository's (which may not exist: the caller reports it)."""
+    dirs = _config_dirs()
+    for d in dirs:
+        if (d / rel).is_file():
+            return d / rel
+    return dirs[-1] / rel
+
+
 def scenario_path(name_or_path: str | Path) -> Path:
     """Resolve "circle" to ``config/circle.yaml``; a path (or a *.yaml name) is used as is."""
     p = Path(name_or_path)

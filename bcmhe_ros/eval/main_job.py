@@ -65,7 +65,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from sim_ros.scenario import load_scenario
+from sim_ros.scenario import config_file, load_scenario
 
 from ..bag.evaluate import evaluate_bag, format_summary
 from ..bag.mcap_io import BagError, PathLock, check_output_path, live_path, read_raw_messages
@@ -91,18 +91,6 @@ DRAIN_STALL_S = 10.0
 (its own stall_timeout, 2 s, flushes ticks whose data was lost, so this is a last resort)."""
 RECORDING_TIMEOUT_S = 10.0
 EXIT_TIMEOUT_S = 20.0
-
-
-def config_file(name: str) -> Path:
-    """``config/<name>``: the installed share directory first, then this repository."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        candidate = Path(get_package_share_directory(PACKAGE)) / 'config' / name
-        if candidate.is_file():
-            return candidate
-    except (ImportError, LookupError, ValueError, OSError):
-        pass
-    return Path(__file__).resolve().parents[2] / 'config' / name
 
 
 # --- children -------------------------------------------------------------------------------

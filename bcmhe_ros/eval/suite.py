@@ -76,7 +76,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim_ros import Simulator, load_scenario
-from sim_ros.scenario import scenario_path
+from sim_ros.scenario import config_file, scenario_path
 
 from ..core import settings as settings_module
 from ..core.angles import wrap_angle
@@ -87,7 +87,6 @@ from . import gtsam_peers
 from .evaluation import settings_for_scenario
 from .feed import feed_ticks
 
-PACKAGE = "bcmhe_ros"
 SUITE = ("circle3", "corridor_straight", "corridor_snake", "sparse", "dense", "double_noise")
 """The suite's scenarios, ``config/suite/<name>.yaml``."""
 PAPER = ("circle", "straight", "snake")
@@ -106,17 +105,8 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 # --- scenarios -------------------------------------------------------------------------------------
 def suite_file(name: str) -> Path:
-    """``config/suite/<name>.yaml``: the installed share directory first, then this repository
-    (as ``eval.main_job.config_file``)."""
-    rel = Path("suite") / f"{name}.yaml"
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        candidate = Path(get_package_share_directory(PACKAGE)) / "config" / rel
-        if candidate.is_file():
-            return candidate
-    except (ImportError, LookupError, ValueError, OSError):
-        pass
-    return Path(__file__).resolve().parents[2] / "config" / rel
+    """``config/suite/<name>.yaml``: the installed share directory first, then this repository."""
+    return config_file(Path("suite") / f"{name}.yaml")
 
 
 def resolve_scenario(name: str) -> Path:
