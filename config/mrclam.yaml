@@ -14,7 +14,7 @@ bcmhe_estimator:
     landmark_init_depth: 3.0           # [m] landmarks are seen from 0.9 to 8.6 m
     landmark_init_sigma_along: 2.0     # [m] wide along the first ray (depth unobserved)
     landmark_init_range_sigma: 0.05    # the camera's ranges place new landmarks (calibrate: robust std-dev 2.0-5.4 % over the 5 robots)
-    prior_gate: 25.0                   # robust arrival cost: 0.30 / 0.28 / 0.07 / 0.27 / 0.38x DR against 0.22 / 0.26 / 0.08 / 0.34 / 0.53x without (README)
+    prior_gate: 200.0                  # robust arrival cost, acting on gross disagreements only: 0.23 / 0.26 / 0.07 / 0.30 / 0.35x DR; 25 (the default) gave 0.30 / 0.28 / 0.07 / 0.27 / 0.38x, none 0.22 / 0.26 / 0.08 / 0.34 / 0.53x (README)
     arrival_frame: "map"               # the linear conditionals: the anchor frame (the default) gave 0.41 / 0.30 / 0.07 / 0.27 / 0.43x (README)
     conditional_inflation: 2.0         # the previous defaults: the suite's 1.5 with reentry_inflation 3 gave 0.59 / 0.28 / 0.08 / 0.31 / 0.34x (README)
     reentry_inflation: 1.0

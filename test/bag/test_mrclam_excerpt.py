@@ -414,9 +414,9 @@ def test_run_bag_beats_dead_reckoning_with_spd_covariances(imported, estimates, 
           f'{summary["final_landmark_error_m"]:.2f} m over {summary["landmarks_scored"]} '
           f'landmarks; ANEES {nees.mean():.1f} (3 = consistent)')
 
-    assert ours < 0.5 * dr                          # measured 0.202 m against 0.664 m
-    assert err[-1] < dr_err[-1]                     # 0.295 m against 1.115 m
-    assert err.max() < dr_err.max()                 # 0.301 m against 1.115 m
+    assert ours < 0.5 * dr                          # measured 0.203 m against 0.664 m
+    assert err[-1] < dr_err[-1]                     # 0.297 m against 1.115 m
+    assert err.max() < dr_err.max()                 # 0.303 m against 1.115 m
     assert ours_h < 0.5 * dr_h                      # 0.053 rad against 0.174 rad
     assert summary['final_landmark_error_m'] < 1.0  # 0.27 m (1.62 m without the ranges)
     # every covariance symmetric positive definite
