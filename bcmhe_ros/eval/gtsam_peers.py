@@ -221,6 +221,25 @@ def birth_factor(kz, kl, z_birth, mean, cov):
     return gtsam.CustomFactor(noise, [kz, kl], err)
 
 
+def add_motion_factors(graph, tick, z_prev, Q_in, wheel: Optional[WheelModel] = None,
+                       z0=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Add tick k's motion factors to ``graph``: the prior on z_0 at k = 0, else the inertial
+    link and (with ``wheel``) the wheel link from z_{k-1}, whose covariance is taken at
+    ``z_prev``, the latest estimate of z_{k-1}. Returns the prediction of z_k (z0, or
+    z_prev + u_k)."""
+    k = tick.k
+    if k == 0:
+        z_pred = np.asarray(z0, float).copy()
+        graph.add(prior_factor(X(0), z_pred))
+        return z_pred
+    u = np.asarray(tick.inertial.delta, float)
+    graph.add(inertial_factor(X(k - 1), X(k), u, Q_in))
+    if wheel is not None:
+        W = wheel_matrix(tick)
+        graph.add(wheel_factor(X(k - 1), X(k), W, wheel.covariance(z_prev, W), wheel))
+    return z_prev + u
+
+
 def stacked_bearing_factor(kz, lkeys, Y, R_vis):
     """All bearings of one tick: e = [y_j - h(z_k, l_j)]_j (2M,), blockdiag(R_vis, ...): the
     cost of M ``bearing_factor``s, evaluated in one vectorised call."""
@@ -407,16 +426,7 @@ def run_isam2(ticks, cfg, *, use_wheels: bool = False, gate: Gate = Gate(),
         k = tick.k
         t0 = time.perf_counter()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if k == 0:
-            z_pred = np.asarray(z0, float).copy()
-            graph.add(prior_factor(X(0), z_pred))
-        else:
-            u = np.asarray(tick.inertial.delta, float)
-            z_pred = z_prev + u
-            graph.add(inertial_factor(X(k - 1), X(k), u, Q_in))
-            if use_wheels:
-                W = wheel_matrix(tick)
-                graph.add(wheel_factor(X(k - 1), X(k), W, wheel.covariance(z_prev, W), wheel))
+        z_pred = add_motion_factors(graph, tick, z_prev, Q_in, wheel, z0)
         values.insert(X(k), z_pred)
         causal[k] = z_pred
         new, seen_keys, seen_y = [], [], []
@@ -662,10 +672,11 @@ def run_batch_lm(ticks, cfg, *, use_wheels: bool = False, init_poses=None, keep=
 
 
 __all__ = ["Gate", "PRIOR_SIGMA", "PeerFailure", "WHEEL_COV_FLOOR", "WheelModel",
-           "bearing_batch", "bearing_factor", "bearing_single", "build_graph",
-           "chi2_at_infinity", "dead_reckoning", "inertial_factor", "initial_landmarks",
-           "observable_landmarks", "observations", "prior_factor", "run_batch_lm", "run_isam2",
-           "stacked_bearing_factor", "triangulate", "wheel_factor", "wheel_matrix", "world_rays"]
+           "add_motion_factors", "bearing_batch", "bearing_factor", "bearing_single",
+           "build_graph", "chi2_at_infinity", "dead_reckoning", "inertial_factor",
+           "initial_landmarks", "observable_landmarks", "observations", "prior_factor",
+           "run_batch_lm", "run_isam2", "stacked_bearing_factor", "triangulate", "wheel_factor",
+           "wheel_matrix", "world_rays"]
 
 
 # --- iSAM2 on a recorded bag without inertial increments (MRCLAM) ----------------------------------
