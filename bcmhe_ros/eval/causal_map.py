@@ -10,8 +10,8 @@ solution's z_c is the posterior mode given the data up to c (for a linear-Gaussi
 the minimum mean-square-error estimate): no causal estimator is more accurate on average, so
 on one seed it shows what the information allows. iSAM2 tracks the same mode with one
 relinearisation step per tick; this re-solves it from scratch at each checkpoint, so it is
-slow (Python factors: ~5 s per checkpoint on a 1,000-tick corridor) and scored only at the
-checkpoints.
+slow (Python factors: ~5 s per checkpoint, ~3 min per run of a 1,660-tick corridor) and scored
+only at the checkpoints.
 
 The start of each solve is the previous checkpoint's solution, new poses predicted by the
 inertial increments and new landmarks at their initialisation mean (``start="warm"``, causal),
@@ -49,6 +49,7 @@ from ..core.landmark_init import initialise_landmarks
 from . import gtsam_peers as gp
 from .evaluation import settings_for_scenario
 from .feed import feed_ticks
+from .suite import resolve_scenario
 
 Z0 = (0.0, 0.0, 0.0)
 
@@ -135,7 +136,6 @@ def run_one(scenario: str, seed: int, every: int = 50, start: str = "warm",
             duration: Optional[float] = None) -> dict:
     """One (scenario, seed): dead reckoning, our default profile and the causal MAP, scored
     over the checkpoints (and, for the first two, over every tick)."""
-    from .suite import resolve_scenario            # the suite's scenario names
     cfg = load_scenario(resolve_scenario(scenario),
                         overrides={} if duration is None else {"duration": duration})
     sim = Simulator(cfg, seed=seed)
@@ -218,7 +218,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.seeds < 1 or a.every < 1 or a.jobs < 1:
         p.error("--seeds, --every and --jobs must be >= 1")
-    from .suite import resolve_scenario
     try:
         for name in a.scenarios:
             resolve_scenario(name)
