@@ -26,7 +26,7 @@ reckoning, of our default profile (``eval.feed``, the suite's settings) and of t
 MAP, and their ratios; then per scenario the means and how many seeds each is above dead
 reckoning; a line per finished run goes to stderr. A run that fails (GTSAM's
 IndeterminantLinearSystem, say) is a row marked failed and the others go on. ``--out`` writes
-``runs.jsonl`` and ``summary.md``. Bad arguments print one line and exit with status 2. This
+``runs.jsonl`` (with every run's position errors at each checkpoint) and ``summary.md``. Bad arguments print one line and exit with status 2. This
 module never imports rclpy.
 """
 from __future__ import annotations
@@ -135,7 +135,8 @@ def _rmse(P, T) -> float:
 def run_one(scenario: str, seed: int, every: int = 50, start: str = "warm",
             duration: Optional[float] = None) -> dict:
     """One (scenario, seed): dead reckoning, our default profile and the causal MAP, scored
-    over the checkpoints (and, for the first two, over every tick)."""
+    over the checkpoints (and, for the first two, over every tick); ``per_checkpoint`` holds
+    each one's position error [m] at every checkpoint."""
     cfg = load_scenario(resolve_scenario(scenario),
                         overrides={} if duration is None else {"duration": duration})
     sim = Simulator(cfg, seed=seed)
@@ -155,6 +156,11 @@ def run_one(scenario: str, seed: int, every: int = 50, start: str = "warm",
            "dr_all_ticks": _rmse(dr, truth), "ours_all_ticks": _rmse(ours, truth),
            "lm_iterations_max": int(r["iterations"].max()),
            "all_converged": bool(r["converged"].all()), "causal_map_s": time.perf_counter() - t0}
+    def err(P):
+        return np.linalg.norm(np.asarray(P)[:, :2] - truth[ks, :2], axis=1).tolist()
+
+    rec["per_checkpoint"] = {"ticks": ks.tolist(), "dr": err(dr[ks]), "ours": err(ours[ks]),
+                             "causal_map": err(r["poses"])}
     rec["ours_over_dr"] = rec["ours"] / rec["dr"]
     rec["causal_map_over_dr"] = rec["causal_map"] / rec["dr"]
     rec["ours_over_causal_map"] = rec["ours"] / rec["causal_map"]

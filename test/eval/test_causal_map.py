@@ -70,6 +70,10 @@ def test_run_one_scores_ours_dead_reckoning_and_the_causal_map_at_the_same_ticks
     for key in ("dr", "ours", "causal_map"):
         assert 0.0 < rec[key] < 0.2, (key, rec[key])
     assert rec["ours_over_dr"] == pytest.approx(rec["ours"] / rec["dr"])
+    pc = rec["per_checkpoint"]
+    assert pc["ticks"] == [49, 99, 149, 199, 200]
+    for key in ("dr", "ours", "causal_map"):       # the RMSE is that of the errors listed
+        assert rec[key] == pytest.approx(float(np.sqrt(np.mean(np.square(pc[key])))), rel=1e-12)
     md = cm.summary_markdown([rec])
     assert "| corridor_snake | 0 |" in md and "| corridor_snake | 1 |" in md
 
